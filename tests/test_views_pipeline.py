@@ -181,3 +181,22 @@ def test_rig_without_lidar_is_refused_at_construction(drift):
 
     with pytest.raises(ValueError, match="has no lidar"):
         ViewPipeline(Rig("r", dict(drift.rig.cameras)), warm_up=False)
+
+
+def test_two_threads_give_the_serial_result(drift, pipe):
+    """The threaded schedule (other cameras splatted while A's occluder is refilled, views composed in parallel)
+    must change the timing only: the serial pipeline is the oracle, compared pixel for pixel."""
+    threaded = ViewPipeline(drift.rig, PipelineConfig(threads=2))
+    pipe.reset()
+    for seq, scan in ((0, drift.lidar_scan(0)), (1, None), (3, drift.lidar_scan(1))):
+        a = pipe.process(_frames(drift, seq), scan)
+        b = threaded.process(_frames(drift, seq), scan)
+        assert a.flags == b.flags == []
+        np.testing.assert_array_equal(a.augmented, b.augmented)
+        assert set(a.novel) == set(b.novel) == {"behind", "between"}
+        for name in a.novel:
+            np.testing.assert_array_equal(a.novel[name], b.novel[name])
+        for name in a.depths:
+            np.testing.assert_array_equal(a.depths[name], b.depths[name])
+        assert a.counts == b.counts
+        assert b.stage_ms["novel"] > 0 and b.stage_ms["occluder"] > 0

@@ -22,7 +22,7 @@ from teleview.rig import Rig
 
 from ._grids import normalised_grid, resize_to
 
-__all__ = ["RenderConfig", "RenderResult", "render", "fill_holes"]
+__all__ = ["RenderConfig", "RenderResult", "Splat", "render", "splat_camera", "compose", "fill_holes"]
 
 
 @dataclass(frozen=True)
@@ -299,54 +299,91 @@ def _image_of(frame) -> np.ndarray:
     return frame.image if hasattr(frame, "image") else np.asarray(frame)
 
 
-def render(
+@dataclass(frozen=True, eq=False)
+class Splat:
+    """One source camera splatted into a virtual camera: ``zbuf`` (H, W) float32 metres (inf = nothing),
+    ``cbuf`` (H, W, 3) uint8, the camera's blend ``weight`` and ``n_points`` that landed near the view."""
+
+    zbuf: np.ndarray
+    cbuf: np.ndarray
+    weight: float
+    n_points: int
+
+
+def splat_camera(
     rig: Rig,
-    frames: Mapping[str, object],
-    depths: Mapping[str, np.ndarray],
+    name: str,
+    frame: object,
+    depth: np.ndarray,
     camera: CameraModel,
     config: RenderConfig = RenderConfig(),
-    skip: Mapping[str, np.ndarray] | None = None,
-) -> RenderResult:
-    """Render the virtual pinhole ``camera`` (pose = rig_from_camera) from ``frames`` (Frame or (H, W, 3) uint8 per
-    camera name) and dense ``depths`` ((h, w) float32 metres per camera name, any resolution: the image is
-    resampled to it). ``skip`` marks source pixels (at depth resolution) not to splat (for example an occluder).
-    Cameras missing a frame or a depth are left out; with none at all the view is black and nothing is covered.
-    """
+    skip: np.ndarray | None = None,
+    out: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Splat:
+    """Splat the rig camera ``name`` (``frame``: Frame or (H, W, 3) uint8; ``depth``: (h, w) float32 metres, the
+    image is resampled to it; ``skip``: (h, w) bool source pixels left out) into the virtual ``camera``.
+    ``out``: (zbuf, cbuf) buffers of the view's size to write into (reset here), e.g. slices of one stack."""
     h, w = camera.height, camera.width
-    names = [n for n in frames if n in depths and n in rig.cameras and frames[n] is not None]
-    zbufs = np.full((max(1, len(names)), h, w), np.inf, np.float32)
-    cbufs = np.zeros((max(1, len(names)), h, w, 3), np.uint8)
-    weights = np.ones(max(1, len(names)), np.float64)
-    target_from_rig = camera.camera_from_world
-    used = 0
-    for i, name in enumerate(names):
-        src_cam = rig.camera(name)
-        d = np.ascontiguousarray(depths[name], dtype=np.float32)
-        hs, ws = d.shape
-        img = np.ascontiguousarray(resize_to(_image_of(frames[name]), hs, ws))
-        grid = normalised_grid(src_cam, hs, ws)
-        t = target_from_rig @ src_cam.world_from_camera
-        sk = np.zeros((hs, ws), np.bool_) if skip is None or name not in skip else skip[name].astype(np.bool_)
-        src_f = src_cam.fx * ws / src_cam.width
-        n = _splat(
-            grid,
-            d,
-            img,
-            sk,
-            np.ascontiguousarray(t[:3, :3]),
-            np.ascontiguousarray(t[:3, 3]),
-            camera.fx,
-            camera.fy,
-            camera.cx,
-            camera.cy,
-            src_f,
-            int(config.max_splat_radius_px),
-            float(config.near_m),
-            zbufs[i],
-            cbufs[i],
-        )
-        used += int(n > 0)
-        weights[i] = 1.0 / (0.05 + float(np.linalg.norm(src_cam.centre_in_world - camera.centre_in_world)))
+    if out is None:
+        zbuf = np.full((h, w), np.inf, np.float32)
+        cbuf = np.zeros((h, w, 3), np.uint8)
+    else:
+        zbuf, cbuf = out
+        zbuf.fill(np.inf)
+        cbuf.fill(0)
+    src_cam = rig.camera(name)
+    d = np.ascontiguousarray(depth, dtype=np.float32)
+    hs, ws = d.shape
+    img = np.ascontiguousarray(resize_to(_image_of(frame), hs, ws))
+    grid = normalised_grid(src_cam, hs, ws)
+    t = camera.camera_from_world @ src_cam.world_from_camera
+    sk = np.zeros((hs, ws), np.bool_) if skip is None else np.ascontiguousarray(skip, dtype=np.bool_)
+    src_f = src_cam.fx * ws / src_cam.width
+    n = _splat(
+        grid,
+        d,
+        img,
+        sk,
+        np.ascontiguousarray(t[:3, :3]),
+        np.ascontiguousarray(t[:3, 3]),
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        src_f,
+        int(config.max_splat_radius_px),
+        float(config.near_m),
+        zbuf,
+        cbuf,
+    )
+    weight = 1.0 / (0.05 + float(np.linalg.norm(src_cam.centre_in_world - camera.centre_in_world)))
+    return Splat(zbuf, cbuf, weight, int(n))
+
+
+def _stacked(arrays: list[np.ndarray]) -> np.ndarray:
+    """``np.stack(arrays)``, without the copy when they already are the slices of one stack, in order."""
+    base = arrays[0].base
+    if (
+        isinstance(base, np.ndarray)
+        and base.shape == (len(arrays),) + arrays[0].shape
+        and base.flags.c_contiguous
+        and all(a.base is base and a.ctypes.data == base[i].ctypes.data for i, a in enumerate(arrays))
+    ):
+        return base
+    return np.stack(arrays)
+
+
+def compose(splats: list[Splat], camera: CameraModel, config: RenderConfig = RenderConfig()) -> RenderResult:
+    """Merge the cameras' splats into the view (visibility-aware blending) and fill its holes."""
+    h, w = camera.height, camera.width
+    if splats:
+        zbufs = _stacked([s.zbuf for s in splats])
+        cbufs = _stacked([s.cbuf for s in splats])
+        weights = np.array([s.weight for s in splats], np.float64)
+    else:
+        zbufs = np.full((1, h, w), np.inf, np.float32)
+        cbufs = np.zeros((1, h, w, 3), np.uint8)
+        weights = np.ones(1, np.float64)
     image = np.zeros((h, w, 3), np.uint8)
     depth = np.zeros((h, w), np.float32)
     _merge(zbufs, cbufs, weights, float(config.blend_rel_depth), image, depth)
@@ -363,4 +400,37 @@ def render(
             cv2.copyTo(up, (~covered).view(np.uint8), image)  # the holes only (boolean indexing is slow)
         else:
             image = fill_holes(image, covered, depth)
-    return RenderResult(image, depth, covered, n_holes, used)
+    return RenderResult(image, depth, covered, n_holes, sum(int(s.n_points > 0) for s in splats))
+
+
+def render(
+    rig: Rig,
+    frames: Mapping[str, object],
+    depths: Mapping[str, np.ndarray],
+    camera: CameraModel,
+    config: RenderConfig = RenderConfig(),
+    skip: Mapping[str, np.ndarray] | None = None,
+) -> RenderResult:
+    """Render the virtual pinhole ``camera`` (pose = rig_from_camera) from ``frames`` (Frame or (H, W, 3) uint8 per
+    camera name) and dense ``depths`` ((h, w) float32 metres per camera name, any resolution: the image is
+    resampled to it). ``skip`` marks source pixels (at depth resolution) not to splat (for example an occluder).
+    Cameras missing a frame or a depth are left out; with none at all the view is black and nothing is covered.
+    It is :func:`splat_camera` for each camera, then :func:`compose`.
+    """
+    names = [n for n in frames if n in depths and n in rig.cameras and frames[n] is not None]
+    zbufs = np.empty((len(names), camera.height, camera.width), np.float32)
+    cbufs = np.empty((len(names), camera.height, camera.width, 3), np.uint8)
+    splats = [
+        splat_camera(
+            rig,
+            n,
+            frames[n],
+            depths[n],
+            camera,
+            config,
+            None if skip is None else skip.get(n),
+            (zbufs[i], cbufs[i]),
+        )
+        for i, n in enumerate(names)
+    ]
+    return compose(splats, camera, config)

@@ -44,7 +44,7 @@ from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
 
 from ._grids import normalised_grid, resize_to
-from .novel import RenderConfig, render
+from .novel import RenderConfig, compose, render, splat_camera
 from .occluder import OccluderConfig, lidar_points_in_rig, occluder_mask, points_in_occluders, remove_occluder
 
 __all__ = [
@@ -270,15 +270,19 @@ class ViewPipeline:
             flags.append(f"{name}_failed: {type(exc).__name__}: {exc}")
             return None
 
+    def _get_pool(self):
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(self.config.threads, thread_name_prefix="teleview-views")
+        return self._pool
+
     def _stage_many(self, name, flags, jobs: dict) -> dict:
         """Run ``jobs`` (key -> (fn, args)) as one stage, in parallel threads when there are several; like
         :meth:`_stage`, a job that raises is counted and flagged and left out of the result."""
         if len(jobs) > 1 and self.config.threads > 1:
-            if self._pool is None:
-                from concurrent.futures import ThreadPoolExecutor
-
-                self._pool = ThreadPoolExecutor(self.config.threads, thread_name_prefix="teleview-views")
-            futures = {k: self._pool.submit(_capture, fn, *args) for k, (fn, args) in jobs.items()}
+            pool = self._get_pool()
+            futures = {k: pool.submit(_capture, fn, *args) for k, (fn, args) in jobs.items()}
             done = {k: f.result() for k, f in futures.items()}
         else:
             done = {k: _capture(fn, *args) for k, (fn, args) in jobs.items()}
@@ -442,6 +446,101 @@ class ViewPipeline:
         self._work_key = key
         return self._work
 
+    def _occluder(self, images, depths, work, flags, counts):
+        """(camera A's frame with its occluder refilled from B, A's occluder mask); A's frame as is without one."""
+        rig = self.rig
+        augmented = images.get(self.camera_a)
+        mask_a = None
+        if augmented is not None and work["mask_a"] is not None:
+            mask_a = work["mask_a"]
+            masks_small = work["masks_small"]
+            if self.camera_a in depths:
+                b = self.camera_b
+                have_b = b is not None and b in images and b in depths
+                res = self._stage(
+                    "occluder",
+                    flags,
+                    remove_occluder,
+                    augmented,
+                    rig.camera(self.camera_a),
+                    depths[self.camera_a],
+                    mask_a,
+                    images[b] if have_b else None,
+                    rig.camera(b) if have_b else None,
+                    depths[b] if have_b else None,
+                    masks_small.get(b) if have_b else None,
+                    self._occ_cfg,
+                )
+                if res is not None:
+                    augmented = res.image
+                    counts["occluder_pixels"] = int(res.mask.sum())
+                    counts["occluder_refilled"] = res.n_refilled
+                    counts["occluder_unseen"] = res.n_unseen
+                if not have_b:
+                    flags.append("occluder_no_helper_camera")
+        return augmented, mask_a
+
+    def _novel_sources(self, images, smalls, augmented, mask_a) -> dict[str, np.ndarray]:
+        """Each camera's frame at depth resolution; camera A's with its occluder refilled."""
+        srcs = {n: smalls.get(n, im) for n, im in images.items()}
+        if augmented is not None and mask_a is not None:
+            dcam = self._depth_cams[self.camera_a]
+            srcs[self.camera_a] = resize_to(augmented, dcam.height, dcam.width)
+        return srcs
+
+    def _views_parallel(self, images, depths, smalls, work, flags, counts, stage_ms):
+        """Occluder removal and novel views with ``threads`` workers: the other cameras are splatted into every
+        view while camera A's occluder is refilled here, then A is splatted and each view composed in parallel.
+        ``stage_ms["occluder"]`` is the refill's own time, ``stage_ms["novel"]`` the rest of the phase's wall time
+        (the stages overlap)."""
+        rig, cfg, a = self.rig, self.config, self.camera_a
+        pool = self._get_pool()
+        skip = {n: m for n, m in work["masks_small"].items() if n != a}
+        order = [n for n in images if n in depths]
+        t_phase = time.perf_counter()
+        futures = {}
+        for vname, vcam in self.novel_cameras.items():
+            for n in order:
+                if n != a:
+                    futures[vname, n] = pool.submit(
+                        _capture,
+                        splat_camera,
+                        rig,
+                        n,
+                        smalls.get(n, images[n]),
+                        depths[n],
+                        vcam,
+                        cfg.render,
+                        skip.get(n),
+                    )
+        t0 = time.perf_counter()
+        augmented, mask_a = self._occluder(images, depths, work, flags, counts)
+        occ_ms = _ms(t0)
+        stage_ms["occluder"] += occ_ms
+        if a in order:
+            src_a = self._novel_sources({a: images[a]}, smalls, augmented, mask_a)[a]
+            for vname, vcam in self.novel_cameras.items():
+                futures[vname, a] = pool.submit(
+                    _capture, splat_camera, rig, a, src_a, depths[a], vcam, cfg.render, None
+                )
+
+        def compose_view(vname, vcam):
+            splats = []
+            for n in order:
+                ok, value = futures[vname, n].result()
+                if not ok:
+                    raise value
+                splats.append(value)
+            return compose(splats, vcam, cfg.render)
+
+        jobs = {vname: (compose_view, (vname, vcam)) for vname, vcam in self.novel_cameras.items()}
+        novel = {}
+        for vname, rr in self._stage_many("novel", flags, jobs).items():
+            novel[vname] = rr.image
+            counts[f"novel_{vname}_holes"] = rr.n_holes
+        stage_ms["novel"] = _ms(t_phase) - occ_ms
+        return augmented, mask_a, novel
+
     def process(self, frames: Mapping[str, Frame | None], scan: Scan | None = None) -> ViewResult:
         """One output frame from the latest frame of each camera and the newest scan (``None``: reuse the last)."""
         t_total = time.perf_counter()
@@ -516,55 +615,28 @@ class ViewPipeline:
                 depths[name] = dense
         stage_ms["complete"] += _ms(t0)
 
-        # 5. occluder removal in camera A
-        augmented = images.get(self.camera_a)
-        mask_a = None
-        t0 = time.perf_counter()
-        if augmented is not None and work["mask_a"] is not None:
-            mask_a = work["mask_a"]
-            if mask_a is not None and self.camera_a in depths:
-                b = self.camera_b
-                have_b = b is not None and b in images and b in depths
-                res = self._stage(
-                    "occluder",
-                    flags,
-                    remove_occluder,
-                    augmented,
-                    rig.camera(self.camera_a),
-                    depths[self.camera_a],
-                    mask_a,
-                    images[b] if have_b else None,
-                    rig.camera(b) if have_b else None,
-                    depths[b] if have_b else None,
-                    masks_small.get(b) if have_b else None,
-                    self._occ_cfg,
-                )
-                if res is not None:
-                    augmented = res.image
-                    counts["occluder_pixels"] = int(res.mask.sum())
-                    counts["occluder_refilled"] = res.n_refilled
-                    counts["occluder_unseen"] = res.n_unseen
-                if not have_b:
-                    flags.append("occluder_no_helper_camera")
-        stage_ms["occluder"] += _ms(t0)
-
-        # 6. novel views
-        novel: dict[str, np.ndarray] = {}
-        t0 = time.perf_counter()
-        if en["novel"] and depths:
-            srcs = {n: smalls.get(n, im) for n, im in images.items()}
-            skip = {n: m for n, m in masks_small.items() if n != self.camera_a}
-            if augmented is not None and mask_a is not None:
-                dcam = self._depth_cams[self.camera_a]
-                srcs[self.camera_a] = resize_to(augmented, dcam.height, dcam.width)  # occluder refilled in A
-            jobs = {
-                vname: (render, (rig, srcs, depths, vcam, cfg.render, skip))
-                for vname, vcam in self.novel_cameras.items()
-            }
-            for vname, rr in self._stage_many("novel", flags, jobs).items():
-                novel[vname] = rr.image
-                counts[f"novel_{vname}_holes"] = rr.n_holes
-        stage_ms["novel"] = _ms(t0)
+        # 5-6. occluder removal in camera A, novel views
+        if cfg.threads > 1 and en["novel"] and depths:
+            augmented, mask_a, novel = self._views_parallel(
+                images, depths, smalls, work, flags, counts, stage_ms
+            )
+        else:
+            t0 = time.perf_counter()
+            augmented, mask_a = self._occluder(images, depths, work, flags, counts)
+            stage_ms["occluder"] += _ms(t0)
+            novel = {}
+            t0 = time.perf_counter()
+            if en["novel"] and depths:
+                srcs = self._novel_sources(images, smalls, augmented, mask_a)
+                skip = {n: m for n, m in masks_small.items() if n != self.camera_a}
+                jobs = {
+                    vname: (render, (rig, srcs, depths, vcam, cfg.render, skip))
+                    for vname, vcam in self.novel_cameras.items()
+                }
+                for vname, rr in self._stage_many("novel", flags, jobs).items():
+                    novel[vname] = rr.image
+                    counts[f"novel_{vname}_holes"] = rr.n_holes
+            stage_ms["novel"] = _ms(t0)
         stage_ms["depth"] = sum(stage_ms[k] for k in ("filter", "project", "pierce", "ground", "complete"))
         stage_ms["total"] = _ms(t_total)
         self.frames_processed += 1
