@@ -12,7 +12,7 @@ const HEADER_BYTES = 24;
 // comes from the ping with the smallest round trip, and never sits below what the chunks' send times prove
 // (a chunk cannot arrive before it was sent).
 const SAME_HOST = /^(127\.|localhost$|\[::1\]$|::1$)/.test(location.hostname);
-const state = { streams: [], byName: {}, clockOffsetMs: 0, minOffsetMs: -Infinity, bestRtt: Infinity, ws: null, hello: null, stats: null, codec: "avc1.42E01F" };
+const state = { streams: [], byName: {}, clockOffsetMs: 0, minOffsetMs: -Infinity, bestRtt: Infinity, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null };
 const $ = (id) => document.getElementById(id);
 
 function nowServerMs() { return performance.timeOrigin + performance.now() + state.clockOffsetMs; }
@@ -30,11 +30,13 @@ function makeTile(info, index) {
   $("tiles").append(tile);
   const s = { info, index, tile, canvas, ctx: canvas.getContext("2d"), meta: title.querySelector(".meta"),
               decoder: null, haveKey: false, frames: 0, presented: [], latencies: [], arrivals: [], toMeasure: null, errors: 0 };
-  s.decoder = makeDecoder(s);
+  if (!state.unsupported) s.decoder = makeDecoder(s);
   if (tile.classList.contains("novel")) attachDrag(s);
   return s;
 }
 
+// A decoder that fails is closed, and a new one is made at the stream's next key frame (about one a second), never
+// in a loop: a browser that cannot decode the codec at all is caught by checkCodec() and told on screen.
 function makeDecoder(s) {
   const dec = new VideoDecoder({
     output: (frame) => {
@@ -42,7 +44,7 @@ function makeDecoder(s) {
       s.toMeasure = frame.timestamp / 1000; // capture time, ms since the epoch
       frame.close();
     },
-    error: (e) => { s.errors++; s.haveKey = false; console.warn(s.info.name, e); s.decoder = makeDecoder(s); },
+    error: (e) => { s.errors++; s.haveKey = false; s.decoder = null; console.warn(s.info.name, e); },
   });
   dec.configure({ codec: state.codec, optimizeForLatency: true });
   return dec;
@@ -62,6 +64,10 @@ function onChunk(buf) {
   s.arrivals.push(nowServerMs() - captureUs / 1000);
   if (s.arrivals.length > 100) s.arrivals.shift();
   if (!key && !s.haveKey) return;
+  if (!s.decoder) {
+    if (state.unsupported) return;
+    s.decoder = makeDecoder(s);
+  }
   if (key) s.haveKey = true;
   if (s.decoder.state !== "configured") return;
   if (s.decoder.decodeQueueSize > 4 && !key) return; // behind: skip to keep latency low
@@ -152,6 +158,22 @@ function attachDrag(s) {
   s.pose = pose;
 }
 
+// WebCodecs without this codec (Firefox on Linux decodes H.264 only through the system's FFmpeg, libavcodec): say so
+// on screen instead of showing blank tiles, and stop making decoders.
+async function checkCodec(codec) {
+  let ok = false;
+  try { ok = (await VideoDecoder.isConfigSupported({ codec, optimizeForLatency: true })).supported === true; } catch (e) { ok = false; }
+  if (ok || codec !== state.codec) return;
+  const firefox = /Firefox\//.test(navigator.userAgent);
+  state.unsupported = `this browser cannot decode ${codec} (H.264) with WebCodecs` + (firefox
+    ? ": Firefox on Linux needs the system's FFmpeg (Debian: apt install libavcodec59) and media.ffmpeg.enabled in about:config"
+    : ": use current Chromium or Firefox");
+  for (const s of state.streams) { if (s.decoder && s.decoder.state !== "closed") s.decoder.close(); s.decoder = null; }
+  $("status").textContent = state.unsupported;
+  $("status").className = "status down";
+  console.warn(state.unsupported);
+}
+
 function send(obj) { if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(obj)); }
 
 function ping() { send({ type: "ping", client_ms: performance.timeOrigin + performance.now() }); }
@@ -165,13 +187,14 @@ function connect() {
   const ws = new WebSocket(wsUrl);
   ws.binaryType = "arraybuffer";
   state.ws = ws;
-  ws.onopen = () => { $("status").textContent = "live"; $("status").className = "status live"; ping(); };
-  ws.onclose = () => { $("status").textContent = "disconnected: retrying"; $("status").className = "status down"; setTimeout(connect, 1000); };
+  ws.onopen = () => { if (state.unsupported) return; $("status").textContent = "live"; $("status").className = "status live"; ping(); };
+  ws.onclose = () => { if (!state.unsupported) $("status").textContent = "disconnected: retrying"; $("status").className = "status down"; setTimeout(connect, 1000); };
   ws.onmessage = (ev) => {
     if (typeof ev.data !== "string") { onChunk(ev.data); return; }
     const msg = JSON.parse(ev.data);
     if (msg.type === "hello") {
       state.hello = msg; state.codec = msg.codec;
+      checkCodec(msg.codec);
       $("tiles").innerHTML = "";
       state.streams = msg.streams.map(makeTile);
       state.byName = Object.fromEntries(state.streams.map((s) => [s.info.name, s]));
@@ -194,7 +217,7 @@ function connect() {
 // for tests and for the curious: window.teleview.summary()
 window.teleview = {
   state,
-  summary: () => Object.fromEntries(state.streams.map((s) => [s.info.name, { frames: s.frames, latency_ms: median(s.latencies), arrival_ms: median(s.arrivals), decode_queue: s.decoder.decodeQueueSize, fps: fpsOf(s), errors: s.errors }])),
+  summary: () => Object.fromEntries(state.streams.map((s) => [s.info.name, { frames: s.frames, latency_ms: median(s.latencies), arrival_ms: median(s.arrivals), decode_queue: s.decoder ? s.decoder.decodeQueueSize : 0, fps: fpsOf(s), errors: s.errors }])),
 };
 
 connect();

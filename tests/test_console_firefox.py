@@ -1,0 +1,167 @@
+"""The console in Debian's Firefox ESR, driven over WebDriver BiDi: the real server, encoders and simulator.
+
+Mirrors test_console_browser.py (Chromium through Playwright): the page loads, every video advances, toggling
+occluder removal changes the augmented view, the latency readout is a number, a screenshot is kept. Plus the
+Firefox-specific fault: without the system's FFmpeg, Firefox's WebCodecs has no H.264, and the page must say so
+instead of showing blank tiles and remaking decoders in a loop.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import time
+
+import pytest
+from console_harness import RunningConsole
+from firefox_harness import FIREFOX, firefox_page
+
+from teleview.sim import SimConfig, SimSource
+
+pytestmark = pytest.mark.slow
+
+CODEC = "avc1.42E01F"  # what the server announces in its hello (server.py)
+
+
+def _sim_source():
+    cfg = SimConfig(seed=3).with_camera_size(320, 180).with_lidar(columns=256)
+    return SimSource(cfg, realtime=True)
+
+
+def _require_firefox():
+    if FIREFOX is None:
+        pytest.fail(
+            "firefox-esr is not installed: run `make setup` (APT_PACKAGES installs Debian's firefox-esr)"
+        )
+
+
+@pytest.fixture(scope="module")
+def firefox():
+    """One headless Firefox for the tests that use default prefs (each navigates it to its own console)."""
+    _require_firefox()
+    with firefox_page() as page:
+        ua = page.evaluate("navigator.userAgent")
+        assert re.search(r"Firefox/\d+", ua), f"not Firefox: {ua}"
+        yield page
+
+
+def _canvas_digest(page, stream: str) -> str:
+    data = page.evaluate(
+        """(name) => document.querySelector(`.tile[data-stream="${name}"] canvas`).toDataURL('image/png')""",
+        stream,
+    )
+    return hashlib.sha256(data.encode()).hexdigest()
+
+
+def _frames(page, stream: str) -> int:
+    return page.evaluate("(s) => (window.teleview.summary()[s] || {frames: 0}).frames", stream)
+
+
+def _wait_frames(page, stream: str, more_than: int, timeout_s: float = 30.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        n = _frames(page, stream)
+        if n > more_than:
+            return n
+        time.sleep(0.1)
+    raise AssertionError(
+        f"stream {stream} did not advance past {more_than} frames in {timeout_s} s in Firefox; "
+        f"summary {page.evaluate('window.teleview.summary()')}; console {page.console_messages[-5:]}"
+    )
+
+
+def test_firefox_page_shows_every_stream_advancing_with_a_latency_readout(firefox, artifacts_dir):
+    page = firefox
+    with RunningConsole(_sim_source()) as c:
+        page.goto(c.url)
+        page.wait_for_selector(".tile canvas")
+        assert page.evaluate("window.isSecureContext"), (
+            "WebCodecs needs a secure context (http://127.0.0.1 is one)"
+        )
+        streams = page.evaluate("window.teleview.state.streams.map(s => s.info.name)")
+        assert {"cam_a", "cam_b", "augmented", "depth"} <= set(streams), streams
+        first = {s: _wait_frames(page, s, 2) for s in streams}
+        digests = {s: _canvas_digest(page, s) for s in streams}
+        for s in streams:  # every video advances: more frames and a changed picture
+            _wait_frames(page, s, first[s] + 5)
+        # the scene's people and vehicle move, so each picture changes (within a few seconds: they walk in)
+        unchanged = set(streams)
+        deadline = time.monotonic() + 20
+        while unchanged and time.monotonic() < deadline:
+            unchanged = {s for s in unchanged if _canvas_digest(page, s) == digests[s]}
+            time.sleep(0.5)
+        assert not unchanged, f"pictures did not change in Firefox: {unchanged}"
+        latency = page.inner_text("#latency")
+        assert re.fullmatch(r"\d+(\.\d+)?", latency), latency
+        assert float(latency) > 0
+        assert page.inner_text("#status") == "live"
+        png = page.screenshot(artifacts_dir / "console_firefox.png")
+        assert (
+            png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+        )  # a real picture of the page, not a blank
+        summary = page.evaluate("window.teleview.summary()")
+        assert all(v["errors"] == 0 for v in summary.values()), (summary, page.console_messages[-5:])
+        # the page reports its measured latency back; the server's stats carry it
+        assert c.server.snapshot()["streams"][0]["latency_ms"] is not None
+
+
+def test_firefox_toggling_an_augmentation_changes_its_view(firefox):
+    page = firefox
+    with RunningConsole(_sim_source()) as c:
+        page.goto(c.url)
+        page.wait_for_selector(".tile canvas")
+        page.wait_for_selector("#toggle-occluder_removal")
+        aug, view = "occluder_removal", "augmented"
+        _wait_frames(page, view, 3)
+        assert c.engine.producer.augmentations[aug] is True
+        page.set_checked(f"#toggle-{aug}", False)  # a real mouse click on the checkbox
+        deadline = time.monotonic() + 10
+        while c.engine.producer.augmentations[aug] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert c.engine.producer.augmentations[aug] is False
+        _wait_frames(page, view, _frames(page, view) + 3)
+        off_image = c.engine.last_images[view].copy()
+        off_digest = _canvas_digest(page, view)
+        page.set_checked(f"#toggle-{aug}", True)
+        while not c.engine.producer.augmentations[aug] and time.monotonic() < deadline + 10:
+            time.sleep(0.05)
+        assert c.engine.producer.augmentations[aug] is True
+        _wait_frames(page, view, _frames(page, view) + 3)
+        on_image = c.engine.last_images[view]
+        changed = (abs(on_image.astype(int) - off_image.astype(int)).max(axis=2) > 40).mean()
+        assert changed > 0.01, f"only {changed:.2%} of the {view} pixels changed when toggling {aug}"
+        assert _canvas_digest(page, view) != off_digest, "Firefox's augmented canvas did not change"
+
+
+def test_firefox_without_h264_says_so_instead_of_blank_tiles():
+    """media.ffmpeg.enabled=false is Firefox without the system's libavcodec: no H.264 in WebCodecs.
+
+    Before the fix the page remade every decoder on each error (about 250 errors per stream per second, the
+    status still "live", tiles blank); now it checks VideoDecoder.isConfigSupported and tells the user.
+    """
+    _require_firefox()
+    with RunningConsole(_sim_source()) as c, firefox_page(prefs={"media.ffmpeg.enabled": False}) as page:
+        page.goto(c.url)
+        # the oracle: Firefox itself says it cannot decode the codec under this pref
+        supported = page.evaluate(
+            "async (c) => (await VideoDecoder.isConfigSupported({codec: c, optimizeForLatency: true})).supported",
+            CODEC,
+        )
+        assert supported is False, (
+            "Firefox decodes H.264 without FFmpeg now: this fault case needs another trigger"
+        )
+        page.wait_for("() => window.teleview.state.unsupported !== null", timeout_s=20)
+        status = page.inner_text("#status")
+        assert f"cannot decode {CODEC}" in status and "libavcodec" in status, status
+        assert page.evaluate("document.querySelector('#status').className") == "status down"
+        page.wait_for("() => window.teleview.state.streams.length > 0")
+        errors0 = {k: v["errors"] for k, v in page.evaluate("window.teleview.summary()").items()}
+        time.sleep(3)  # three key-frame intervals: no decoder is made again, so no new errors
+        summary = page.evaluate("window.teleview.summary()")
+        assert all(v["frames"] == 0 for v in summary.values()), summary
+        assert {k: v["errors"] for k, v in summary.items()} == errors0, (errors0, summary)
+        assert all(e <= 3 for e in errors0.values()), (
+            errors0
+        )  # at most the few decoders made before the check
+        # the rest of the console still works: stats keep coming
+        assert page.evaluate("window.teleview.state.stats !== null")
