@@ -5,7 +5,11 @@
 // World frame: the task arena's (z up), as the server sends it. Each eye's sphere keeps its camera's orientation and
 // follows the eye, so head motion is rendered every display frame while the textures update at the video's rate.
 // Latency: capture -> screen per presented stereo frame; control -> motion from a drive input to the first presented
-// frame whose state has applied it and shows the vehicle moved. Both use the server's clock (ping/pong offset).
+// frame whose state has applied it and shows the vehicle moved. Both use the server's clock (ping/pong offset where
+// the page is on another host; none on the same host, where both read the same wall clock).
+// The preview draws only when something on it changed (a new video frame, the head, the AR, the window), so the
+// display loop stays idle between camera frames and a new frame is drawn at the next display frame; a headset's
+// session, and ?render=always, draw every display frame.
 import * as THREE from "/static/vendor/three.module.js";
 
 const params = new URLSearchParams(location.search);
@@ -15,8 +19,16 @@ const wsUrl = `${location.protocol === "https:" ? "wss" : "ws"}://${location.hos
 const HEADER_BYTES = 24;
 const MAGENTA = 0xff00ff; // A1 marker: the scene never uses it, so tests can find it
 const $ = (id) => document.getElementById(id);
+const SAME_HOST = /^(127\.|localhost$|\[::1\]$|::1$)/.test(location.hostname);
+const RENDER_ALWAYS = params.get("render") === "always";
 const median = (a) => { if (!a.length) return null; const s = [...a].sort((x, y) => x - y); return s[Math.floor(s.length / 2)]; };
 const push = (a, v, n = 200) => { a.push(v); if (a.length > n) a.shift(); };
+// per stereo frame: capture, server send (header), arrival, decoded, drawn into the texture, presented
+function traceOf(captureUs) {
+  let t = state.trace.get(captureUs);
+  if (!t) { t = { capture: captureUs / 1000 }; state.trace.set(captureUs, t); if (state.trace.size > 300) state.trace.delete(state.trace.keys().next().value); }
+  return t;
+}
 
 const state = {
   ws: null, hello: null, task: null, clockOffsetMs: 0, bestRtt: Infinity, codec: "avc1.42E01F",
@@ -25,12 +37,14 @@ const state = {
   seq: 0, command: [0, 0], pendingInput: null, xrSupported: false, xr: false,
   study: null, presented: 0, presentTimes: [], videoLatency: [], controlLatency: [], frameMs: [], renderMs: [], lastRaf: null,
   rejected: 0, errors: 0, arrival: [], decoded: [], controlSplit: [], video: null, stereoIndex: 0, skipped: 0,
+  dirty: true, rendered: 0, trace: new Map(), // capture_us -> where each stereo frame was when (server-clock ms): see traceOf()
 };
 const nowServerMs = () => performance.timeOrigin + performance.now() + state.clockOffsetMs;
 
 // -- three.js scene -----------------------------------------------------------------------------------------------
 const canvas = $("view");
-const renderer = new THREE.WebGLRenderer({ canvas, antialias: false, preserveDrawingBuffer: true });
+// no preserveDrawingBuffer: an undrawn display frame keeps showing the last drawing without a copy per frame
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: false });
 // ?scale=0.5 renders the preview at half resolution (software WebGL on a small CPU); 1 by default
 const RENDER_SCALE = Math.max(0.25, Math.min(2, Number(params.get("scale")) || 1));
 renderer.setPixelRatio(RENDER_SCALE);
@@ -163,6 +177,7 @@ function applyFrameState(fs) {
   gridPlane.visible = aug === "A2";
   if (aug === "A2") drawGrid(fs.grid, fs.active, reachedSet);
   $("targets").textContent = `${fs.reached} / ${state.task.targets}`;
+  state.dirty = true;
 }
 
 // -- head pose and eyes -------------------------------------------------------------------------------------------
@@ -268,7 +283,7 @@ async function enterXR() {
   // the arena placed so that the headset's start pose (identity, three.js axes) is the cameras' home pose
   const home = headMatrix(v).multiply(FLIP).setPosition(v.centre);
   world.matrix.copy(home.clone().invert()); world.matrixWorldNeedsUpdate = true;
-  session.addEventListener("end", () => { state.xr = false; renderer.xr.enabled = false; world.matrix.identity(); world.matrixWorldNeedsUpdate = true; });
+  session.addEventListener("end", () => { state.xr = false; renderer.xr.enabled = false; world.matrix.identity(); world.matrixWorldNeedsUpdate = true; state.dirty = true; });
 }
 
 function xrEyes() {
@@ -290,9 +305,13 @@ function makeDecoder() {
   const v = state.video;
   const dec = new VideoDecoder({
     output: (frame) => {
-      push(state.decoded, nowServerMs() - frame.timestamp / 1000);
+      const tr = traceOf(frame.timestamp);
+      tr.decoded = nowServerMs();
+      push(state.decoded, tr.decoded - frame.timestamp / 1000);
       v.ctx.drawImage(frame, 0, 0, v.canvas.width, v.canvas.height);
       v.tex.needsUpdate = true;
+      state.dirty = true;
+      tr.drawn = nowServerMs();
       const fs = state.frameStates.get(frame.timestamp);
       frame.close();
       if (fs) { state.shown = fs; applyFrameState(fs); }
@@ -310,7 +329,10 @@ function onChunk(buf) {
   const v = state.video;
   const key = (dv.getUint8(1) & 1) === 1;
   const captureUs = Number(dv.getBigInt64(8, true) / 1000n);
-  push(state.arrival, nowServerMs() - captureUs / 1000);
+  const tr = traceOf(captureUs);
+  tr.arrived = nowServerMs();
+  tr.sent = Number(dv.getBigInt64(16, true) / 1000n) / 1000;
+  push(state.arrival, tr.arrived - captureUs / 1000);
   if (!key && !v.haveKey) return;
   if (key) v.haveKey = true;
   if (v.decoder.state !== "configured") return;
@@ -324,13 +346,22 @@ function frame() {
   if (state.lastRaf !== null) push(state.frameMs, t0 - state.lastRaf);
   state.lastRaf = t0;
   pollGamepad();
-  if (state.xr) { xrEyes(); renderer.render(scene, cams.left); } else renderPreview();
-  push(state.renderMs, performance.now() - t0);
-  const m = state.toMeasure;
+  const [w, h] = [canvas.clientWidth, canvas.clientHeight];
+  if (w !== state.cssSize?.[0] || h !== state.cssSize?.[1]) { state.cssSize = [w, h]; state.dirty = true; }
+  const draw = state.xr || RENDER_ALWAYS || state.dirty;
+  if (draw) {
+    state.dirty = false;
+    if (state.xr) { xrEyes(); renderer.render(scene, cams.left); } else renderPreview();
+    state.rendered++;
+    push(state.renderMs, performance.now() - t0);
+  }
+  const m = draw ? state.toMeasure : null;
   if (m) {
     state.toMeasure = null;
     state.presented++;
     push(state.presentTimes, performance.now(), 50);
+    const tr = state.trace.get(m.ts);
+    if (tr) { tr.raf = performance.timeOrigin + t0 + state.clockOffsetMs; tr.presented = nowServerMs(); }
     // the frame state's t_ns is the exact capture time (the header's carries the engine's one-off clock offset)
     push(state.videoLatency, nowServerMs() - (m.fs ? m.fs.t_ns / 1e6 : m.ts / 1000));
     const p = state.pendingInput;
@@ -396,6 +427,7 @@ canvas.addEventListener("pointermove", (e) => {
   if (!drag) return;
   state.yaw = Math.max(-1.4, Math.min(1.4, state.yaw + (e.clientX - drag[0]) * 0.004));
   state.pitch = Math.max(-1.0, Math.min(1.0, state.pitch - (e.clientY - drag[1]) * 0.004));
+  state.dirty = true; // head motion: drawn at the next display frame
   drag = [e.clientX, e.clientY];
 });
 
@@ -404,7 +436,7 @@ function ping() { send({ type: "ping", client_ms: performance.timeOrigin + perfo
 
 function setViewpoint(name) { state.viewpoint = name; $("viewpoint").value = name; send({ type: "viewpoint", name }); }
 function setAugmentation(name) { state.augmentation = name; $("augmentation").value = name; send({ type: "augmentation", name }); if (state.shown) applyFrameState(state.shown); }
-function setMode(name) { state.mode = name; $("mode").value = name; }
+function setMode(name) { state.mode = name; $("mode").value = name; state.dirty = true; }
 $("viewpoint").addEventListener("change", (e) => { setViewpoint(e.target.value); e.target.blur(); });
 $("augmentation").addEventListener("change", (e) => { setAugmentation(e.target.value); e.target.blur(); });
 $("mode").addEventListener("change", (e) => { setMode(e.target.value); e.target.blur(); });
@@ -444,7 +476,7 @@ function connect() {
       if (state.frameStates.size > 120) state.frameStates.delete(state.frameStates.keys().next().value);
     } else if (msg.type === "pong") {
       const t1 = performance.timeOrigin + performance.now(), rtt = t1 - msg.client_ms;
-      if (rtt <= state.bestRtt * 1.5 || rtt < 2) { state.bestRtt = Math.min(state.bestRtt, rtt); state.clockOffsetMs = msg.server_ns / 1e6 - (msg.client_ms + t1) / 2; }
+      if (rtt < state.bestRtt) { state.bestRtt = rtt; if (!SAME_HOST) state.clockOffsetMs = msg.server_ns / 1e6 - (msg.client_ms + t1) / 2; }
     } else if (msg.type === "error") { state.rejected++; console.warn("server rejected a control message:", msg.message); }
   };
 }
@@ -514,7 +546,7 @@ function showStudy(step) {
 window.immersive = {
   state, setViewpoint, setAugmentation, setMode,
   summary: () => ({
-    presented: state.presented, errors: state.errors, skipped: state.skipped, rejected: state.rejected, viewpoint: state.shown && state.shown.viewpoint,
+    presented: state.presented, rendered: state.rendered, errors: state.errors, skipped: state.skipped, rejected: state.rejected, viewpoint: state.shown && state.shown.viewpoint,
     augmentation: state.augmentation, mode: state.mode, xr_supported: state.xrSupported,
     anchors: state.shown && state.shown.anchors, video_latency_ms: median(state.videoLatency),
     control_latency_ms: [...state.controlLatency], frame_ms: median(state.frameMs), render_ms: median(state.renderMs),
