@@ -162,3 +162,21 @@ def test_bad_arguments_name_what_was_expected():
         complete(np.zeros((20, 30), np.float32), None)
     with pytest.raises(ValueError, match=r"must be \(H, W\)"):
         complete(np.zeros((20, 30, 1), np.float32), img)
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threads_split_rows_without_changing_the_result(motorcycle, threads):
+    """Guided completion over bands of rows in threads must equal the one-thread result bit for bit (the serial
+    kernel is the oracle); the ignore mask is set on part of the image so that path is split too."""
+    from teleview.depth import CompletionConfig
+
+    left, _, _, valid, depth = motorcycle
+    sampled = np.zeros_like(valid)
+    sampled[::6, ::2] = True
+    sparse = np.where(sampled & valid, depth, 0).astype(np.float32)
+    ignore = np.zeros(valid.shape, bool)
+    ignore[100:220, 300:500] = True
+    serial = complete(sparse, left, config=CompletionConfig(threads=1), ignore_colour=ignore)
+    split = complete(sparse, left, config=CompletionConfig(threads=threads), ignore_colour=ignore)
+    assert sparse.size >= 60_000  # large enough that level 0 is split
+    np.testing.assert_array_equal(serial, split)

@@ -35,12 +35,15 @@ class CompletionConfig:
     ``radius`` the coarse cells looked at on each pull step: 0 = the 2x2 bilinear parents, r = (2r+1)^2 around.
     ``inverse_depth``: interpolate 1/depth, in which any plane is linear in the pixel coordinates (and near
     surfaces win at edges). ``ipbasic_max_depth_m`` is IP-Basic's inversion constant (100 m in the paper).
+    ``threads``: the large pyramid levels are split into this many bands of rows, one thread each (OpenCV runs
+    IP-Basic's filters on all cores too); the result does not depend on it.
     """
 
     colour_sigma: float = 6.0
     inverse_depth: bool = True
     radius: int = 0
     ipbasic_max_depth_m: float = 100.0
+    threads: int = 2
 
 
 _DEFAULT = CompletionConfig()
@@ -96,33 +99,27 @@ def _ipbasic(sparse: np.ndarray, max_depth_m: float) -> np.ndarray:
 
 # -- guided push-pull -----------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def _sanitise(sparse, inverse):
-    """Sparse depth (or its inverse) with non-finite and non-positive values set to 0, and its 0/1 weights."""
-    h, w = sparse.shape
-    val = np.zeros((h, w), np.float32)
-    wgt = np.zeros((h, w), np.float32)
-    for r in range(h):
+def _sanitise(sparse, inverse, val, wgt, r_lo, r_hi):
+    """Rows r_lo..r_hi of the sparse depth (or its inverse) with non-finite and non-positive values set to 0,
+    and its 0/1 weights, written into the zeroed ``val`` and ``wgt``."""
+    w = sparse.shape[1]
+    for r in range(r_lo, r_hi):
         for c in range(w):
             x = sparse[r, c]
             if np.isfinite(x) and x > 0:
                 val[r, c] = 1.0 / x if inverse else x
                 wgt[r, c] = 1.0
-    return val, wgt
 
 
 @njit(cache=True, nogil=True)
-def _push_all(val, wgt, col, guide, ignore):
-    """One pyramid step up in one pass: sample-weighted value and sample colour, sample count, mean guide colour,
-    any-ignored; and whether every coarse cell holds a sample (the pyramid can stop there)."""
+def _push_all(val, wgt, col, guide, ignore, v2, w2a, c2, g2, i2, r_lo, r_hi):
+    """One pyramid step up in one pass, coarse rows r_lo..r_hi, into the zeroed coarse arrays: sample-weighted
+    value (v2) and sample colour (c2), sample count (w2a), mean guide colour (g2), any-ignored (i2); returns
+    whether every coarse cell of those rows holds a sample (the pyramid can stop there)."""
     h, w = val.shape
-    h2, w2 = (h + 1) // 2, (w + 1) // 2
-    v2 = np.zeros((h2, w2), np.float32)
-    w2a = np.zeros((h2, w2), np.float32)
-    c2 = np.zeros((h2, w2, 3), np.float32)
-    g2 = np.zeros((h2, w2, 3), np.float32)
-    i2 = np.zeros((h2, w2), np.uint8)
+    w2 = v2.shape[1]
     all_known = True
-    for r in range(h2):
+    for r in range(r_lo, r_hi):
         for c in range(w2):
             sw = 0.0
             sv = 0.0
@@ -167,7 +164,7 @@ def _push_all(val, wgt, col, guide, ignore):
                 c2[r, c, 2] = s2 / sw
             else:
                 all_known = False
-    return v2, w2a, c2, g2, i2, all_known
+    return all_known
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -249,15 +246,16 @@ def _colour_lut():
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _pull_bilinear(val, wgt, guide, ignore, coarse_val, coarse_ok, coarse_col, inv_sigma2, lut):
-    """The 2x2 (bilinear parents) pull of :func:`_pull`, specialised: float32 and a table for the colour weight."""
+def _pull_bilinear(
+    val, wgt, guide, ignore, coarse_val, coarse_ok, coarse_col, inv_sigma2, lut, out, ok, r_lo, r_hi
+):
+    """The 2x2 (bilinear parents) pull of :func:`_pull`, specialised: float32 and a table for the colour weight.
+    Rows r_lo..r_hi, written into ``out`` (every pixel) and the zeroed ``ok``."""
     h, w = val.shape
     hc, wc = coarse_val.shape
-    out = np.empty((h, w), np.float32)
-    ok = np.zeros((h, w), np.uint8)
     scale = np.float32(inv_sigma2 * _LUT_BINS / _LUT_RANGE)
     top = _LUT_BINS
-    for r in range(h):
+    for r in range(r_lo, r_hi):
         yr = (r + 0.5) * 0.5 - 0.5
         r0 = int(np.floor(yr))
         fy = np.float32(yr - r0)
@@ -307,7 +305,6 @@ def _pull_bilinear(val, wgt, guide, ignore, coarse_val, coarse_ok, coarse_col, i
                 ok[r, c] = 1
             else:
                 out[r, c] = 0.0
-    return out, ok
 
 
 @njit(cache=True, nogil=True)
@@ -330,22 +327,61 @@ def _pull_colour(wgt, col, coarse_col, coarse_ok):
 _LUT = _colour_lut()
 
 
+_SPLIT_MIN_PIXELS = 60_000  # levels smaller than this run in one thread (the hand-off would cost more)
+_POOL = None
+
+
+def _row_parts(h: int, w: int, threads: int) -> list[tuple[int, int]]:
+    parts = max(1, min(threads, h)) if h * w >= _SPLIT_MIN_PIXELS else 1
+    edges = [h * i // parts for i in range(parts + 1)]
+    return list(zip(edges[:-1], edges[1:], strict=True))
+
+
+def _by_rows(kernel, h: int, w: int, threads: int, *args) -> list:
+    """``kernel(*args, r_lo, r_hi)`` over bands of rows, in ``threads`` threads for a large level (the kernels
+    release the GIL and each writes only its own rows, so the result equals one serial call)."""
+    parts = _row_parts(h, w, threads)
+    if len(parts) == 1:
+        return [kernel(*args, 0, h)]
+    global _POOL
+    if _POOL is None or _POOL._max_workers < len(parts) - 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max(len(parts) - 1, 1), thread_name_prefix="teleview-complete")
+    futures = [_POOL.submit(kernel, *args, lo, hi) for lo, hi in parts[1:]]
+    first = kernel(*args, *parts[0])
+    return [first] + [f.result() for f in futures]
+
+
 def _guided(
     sparse: np.ndarray, image: np.ndarray, cfg: CompletionConfig, ignore: np.ndarray | None
 ) -> np.ndarray:
-    val, wgt = _sanitise(sparse, bool(cfg.inverse_depth))
+    h, w = sparse.shape
+    nt = max(1, int(cfg.threads))
+    val = np.zeros((h, w), np.float32)
+    wgt = np.zeros((h, w), np.float32)
+    _by_rows(_sanitise, h, w, nt, sparse, bool(cfg.inverse_depth), val, wgt)
     guide = image  # level 0 colours stay uint8 (no full-size float copy)
     ign = np.zeros(val.shape, np.uint8) if ignore is None else np.ascontiguousarray(ignore, dtype=np.uint8)
     ignores = [ign]
     vals, wgts, cols, guides = [val], [wgt], [guide], [guide]
     while min(vals[-1].shape) > 1:
-        v2, w2, c2, g2, i2, all_known = _push_all(vals[-1], wgts[-1], cols[-1], guides[-1], ignores[-1])
+        hh, ww = vals[-1].shape
+        h2, w2 = (hh + 1) // 2, (ww + 1) // 2
+        v2 = np.zeros((h2, w2), np.float32)
+        wa = np.zeros((h2, w2), np.float32)
+        c2 = np.zeros((h2, w2, 3), np.float32)
+        g2 = np.zeros((h2, w2, 3), np.float32)
+        i2 = np.zeros((h2, w2), np.uint8)
+        known = _by_rows(
+            _push_all, h2, w2, nt, vals[-1], wgts[-1], cols[-1], guides[-1], ignores[-1], v2, wa, c2, g2, i2
+        )
         vals.append(v2)
-        wgts.append(w2)
+        wgts.append(wa)
         cols.append(c2)
         guides.append(g2)
         ignores.append(i2)
-        if all_known:  # every cell holds a sample: nothing above would be used
+        if all(known):  # every cell holds a sample: nothing above would be used
             break
     if not wgts[-1].any():
         return np.zeros_like(val)
@@ -357,8 +393,25 @@ def _guided(
     cur_col = cols[top]
     for lvl in range(top - 1, -1, -1):
         if cfg.radius == 0:
-            new_val, new_ok = _pull_bilinear(
-                vals[lvl], wgts[lvl], guides[lvl], ignores[lvl], cur_val, cur_ok, cur_col, inv_sigma2, lut
+            hh, ww = vals[lvl].shape
+            new_val = np.empty((hh, ww), np.float32)
+            new_ok = np.zeros((hh, ww), np.uint8)
+            _by_rows(
+                _pull_bilinear,
+                hh,
+                ww,
+                nt,
+                vals[lvl],
+                wgts[lvl],
+                guides[lvl],
+                ignores[lvl],
+                cur_val,
+                cur_ok,
+                cur_col,
+                inv_sigma2,
+                lut,
+                new_val,
+                new_ok,
             )
         else:
             new_val, new_ok = _pull(

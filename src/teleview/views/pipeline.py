@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -67,8 +67,9 @@ class PipelineConfig:
     picks the rig's first and second camera. ``depth_scale``: depth images are computed at this fraction of each
     camera's resolution. ``novel_scale``: novel views at this fraction of camera A's resolution.
     ``max_scan_age_ms``: a scan older than this (against the newest frame) is still used but flagged stale.
-    ``threads``: the cameras' completions and the novel views each run in this many threads (1 = serial, the
-    default: on a shared two-core machine two threads were slower).
+    ``threads``: the cameras' completions, camera A's occluder refill with the other cameras' splats, and the
+    novel views each run in this many threads (1 = the stages one after another, each completion splitting its
+    large levels over ``completion_config.threads``). The output does not depend on it.
     """
 
     augmented_camera: str | None = None
@@ -296,15 +297,21 @@ class ViewPipeline:
                 flags.append(f"{name}_failed: {type(value).__name__}: {value}")
         return out
 
-    def _complete_one(self, name: str, img: np.ndarray, sparse: np.ndarray, ignore: np.ndarray | None):
-        """(frame at depth resolution, dense depth) of one camera."""
+    def _complete_one(
+        self, name: str, img: np.ndarray, sparse: np.ndarray, ignore: np.ndarray | None, threaded: bool
+    ):
+        """(frame at depth resolution, dense depth) of one camera; ``threaded``: the cameras already run in
+        parallel, so the completion itself stays in one thread."""
         cfg, dcam = self.config, self._depth_cams[name]
         small = resize_to(img, dcam.height, dcam.width)
+        ccfg = cfg.completion_config
+        if threaded and ccfg.threads != 1:
+            ccfg = replace(ccfg, threads=1)
         dense = complete(
             sparse,
             small,
             method=cfg.completion,
-            config=cfg.completion_config,
+            config=ccfg,
             ignore_colour=ignore if cfg.completion == "guided" else None,
         )
         return small, dense
@@ -608,7 +615,7 @@ class ViewPipeline:
             if sparse is None:
                 continue
             ignore = masks_small.get(name) if name == self.camera_a else None
-            jobs[name] = (self._complete_one, (name, img, sparse, ignore))
+            jobs[name] = (self._complete_one, (name, img, sparse, ignore, cfg.threads > 1))
         for name, res in self._stage_many("complete", flags, jobs).items():
             smalls[name], dense = res
             if dense is not None:
