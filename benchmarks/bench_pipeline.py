@@ -1,7 +1,7 @@
 """Benchmark and evaluation of view generation (issue 3): writes benchmarks/results/pipeline.json.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--quick]
-    .venv/bin/python benchmarks/bench_pipeline.py --before REV [--rounds N]
+    .venv/bin/python benchmarks/bench_pipeline.py --before REV [--rounds N] [--threads T]
 
 Depth completion (guided vs IP-Basic, side by side, on Middlebury and KITTI), the temporal filter, occluder removal
 and novel views on the sim against its exact renders, and the pipeline's per-stage speed at 1280x720 with two
@@ -10,11 +10,12 @@ average is recorded before and after: other sessions share this machine's two co
 
 ``--before REV``: the pipeline's speed only, at git revision REV (its ``src`` exported to a temporary folder) and
 at the working tree, alternated ``--rounds`` times (default 3) in fresh processes so that both see the same load;
-writes benchmarks/results/pipeline_before_after.json.
+writes benchmarks/results/pipeline_before_after.json. ``--threads T`` runs both with ``PipelineConfig(threads=T)``.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -39,7 +40,9 @@ for seq in range(50):
         nxt += 1
         scan = drift.lidar_scan(nxt - 1)
     inputs.append((fr, scan))
-pipe = ViewPipeline(drift.rig, PipelineConfig())
+import os
+threads = int(os.environ.get("TELEVIEW_BENCH_THREADS", "1"))
+pipe = ViewPipeline(drift.rig, PipelineConfig(threads=threads) if threads != 1 else PipelineConfig())
 rows = [pipe.process(fr, scan).stage_ms for fr, scan in inputs]
 print(json.dumps({k: {"median_ms": float(np.median([r[k] for r in rows])),
                       "mean_ms": float(np.mean([r[k] for r in rows]))} for k in rows[0]}))
@@ -50,13 +53,18 @@ def _git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
 
 
-def before_after(rev: str, rounds: int) -> dict:
+def before_after(rev: str, rounds: int, threads: int = 1) -> dict:
     """Speed at ``rev`` and at the working tree, alternated in fresh processes."""
     import numpy as np
 
     from teleview.views.evaluate import machine_info
 
-    out: dict = {"machine": machine_info(), "before_rev": _git("rev-parse", rev), "rounds": rounds}
+    out: dict = {
+        "machine": machine_info(),
+        "before_rev": _git("rev-parse", rev),
+        "rounds": rounds,
+        "pipeline_threads": threads,
+    }
     with tempfile.TemporaryDirectory() as tmp:
         archive = subprocess.run(["git", "archive", rev, "src"], cwd=REPO, capture_output=True, check=True)
         subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
@@ -66,7 +74,7 @@ def before_after(rev: str, rounds: int) -> dict:
                 load = os.getloadavg()[0]
                 res = subprocess.run(
                     [sys.executable, "-c", _SPEED],
-                    env=dict(os.environ, PYTHONPATH=str(src)),
+                    env=dict(os.environ, PYTHONPATH=str(src), TELEVIEW_BENCH_THREADS=str(threads)),
                     cwd=tmp,
                     capture_output=True,
                     text=True,
@@ -89,10 +97,21 @@ def before_after(rev: str, rounds: int) -> dict:
 
 
 def main() -> None:
-    if "--before" in sys.argv:
-        rev = sys.argv[sys.argv.index("--before") + 1]
-        rounds = int(sys.argv[sys.argv.index("--rounds") + 1]) if "--rounds" in sys.argv else 3
-        result = before_after(rev, rounds)
+    ap = argparse.ArgumentParser(
+        description="View generation (issue 3): quality against ground truth and per-stage speed at 1280x720.",
+        epilog="Writes benchmarks/results/pipeline.json (or pipeline_quick.json, pipeline_before_after.json).",
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help="fewer frames and scans (a smoke run, not for quoting)"
+    )
+    ap.add_argument("--before", metavar="REV", help="speed only: git revision REV against the working tree")
+    ap.add_argument("--rounds", type=int, default=3, help="with --before: alternations in fresh processes")
+    ap.add_argument(
+        "--threads", type=int, default=1, help="with --before: PipelineConfig(threads=T) for both"
+    )
+    args = ap.parse_args()
+    if args.before:
+        result = before_after(args.before, args.rounds, args.threads)
         out = REPO / "benchmarks" / "results" / "pipeline_before_after.json"
         out.write_text(json.dumps(result, indent=2) + "\n")
         for tag in ("before", "after"):
@@ -101,10 +120,9 @@ def main() -> None:
         return
     from teleview.views.evaluate import format_table, run_all
 
-    quick = "--quick" in sys.argv
     data = REPO.parent / "shared" / "data"
-    result = run_all(data if (data / "PROVENANCE.md").exists() else None, quick=quick)
-    out = REPO / "benchmarks" / "results" / ("pipeline_quick.json" if quick else "pipeline.json")
+    result = run_all(data if (data / "PROVENANCE.md").exists() else None, quick=args.quick)
+    out = REPO / "benchmarks" / "results" / ("pipeline_quick.json" if args.quick else "pipeline.json")
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(format_table(result))
     print(f"wrote {out}")
