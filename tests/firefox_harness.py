@@ -252,31 +252,56 @@ class FirefoxPage:
     def inner_text(self, selector: str) -> str:
         return self.evaluate("(s) => document.querySelector(s).innerText", selector)
 
-    def click(self, selector: str):
-        """A real mouse click at the element's centre (input.performActions), as a user makes it."""
+    def _centre(self, selector: str) -> tuple[int, int]:
         x, y = self.evaluate(
             """(s) => { const e = document.querySelector(s); e.scrollIntoView({block: "center"});
                         const r = e.getBoundingClientRect(); return [r.left + r.width / 2, r.top + r.height / 2]; }""",
             selector,
         )
-        self.send(
-            "input.performActions",
-            {
-                "context": self.context,
-                "actions": [
-                    {
-                        "type": "pointer",
-                        "id": "mouse",
-                        "parameters": {"pointerType": "mouse"},
-                        "actions": [
-                            {"type": "pointerMove", "x": round(x), "y": round(y)},
-                            {"type": "pointerDown", "button": 0},
-                            {"type": "pointerUp", "button": 0},
-                        ],
-                    }
-                ],
-            },
+        return round(x), round(y)
+
+    def _pointer(self, actions: list[dict]):
+        source = {
+            "type": "pointer",
+            "id": "mouse",
+            "parameters": {"pointerType": "mouse"},
+            "actions": actions,
+        }
+        self.send("input.performActions", {"context": self.context, "actions": [source]})
+
+    def click(self, selector: str):
+        """A real mouse click at the element's centre (input.performActions), as a user makes it."""
+        x, y = self._centre(selector)
+        self._pointer(
+            [
+                {"type": "pointerMove", "x": x, "y": y},
+                {"type": "pointerDown", "button": 0},
+                {"type": "pointerUp", "button": 0},
+            ]
         )
+
+    def drag(self, selector: str, dx: int, dy: int, steps: int = 5):
+        """Press the left button at the element's centre, move by (dx, dy) CSS pixels in ``steps`` moves, release."""
+        x, y = self._centre(selector)
+        moves = [
+            {"type": "pointerMove", "x": x + round(dx * i / steps), "y": y + round(dy * i / steps)}
+            for i in range(1, steps + 1)
+        ]
+        self._pointer(
+            [{"type": "pointerMove", "x": x, "y": y}, {"type": "pointerDown", "button": 0}]
+            + moves
+            + [{"type": "pointerUp", "button": 0}]
+        )
+
+    def wheel(self, selector: str, delta_y: int):
+        """One mouse-wheel scroll of ``delta_y`` pixels over the element's centre."""
+        x, y = self._centre(selector)
+        source = {
+            "type": "wheel",
+            "id": "wheel",
+            "actions": [{"type": "scroll", "x": x, "y": y, "deltaX": 0, "deltaY": delta_y}],
+        }
+        self.send("input.performActions", {"context": self.context, "actions": [source]})
 
     def set_checked(self, selector: str, checked: bool):
         if self.evaluate("(s) => document.querySelector(s).checked", selector) != checked:

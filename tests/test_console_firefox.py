@@ -165,3 +165,38 @@ def test_firefox_without_h264_says_so_instead_of_blank_tiles():
         )  # at most the few decoders made before the check
         # the rest of the console still works: stats keep coming
         assert page.evaluate("window.teleview.state.stats !== null")
+
+
+def test_firefox_dragging_a_novel_view_turns_it_and_the_wheel_moves_it(firefox):
+    """Pointer capture and a non-passive wheel listener, in Firefox. Expected offsets from app.js's mapping:
+    0.2 degree of yaw per pixel dragged right, 0.25 m back along rig x per wheel notch down (deltaY > 0)."""
+    page = firefox
+    with RunningConsole(_sim_source()) as c:
+        page.goto(c.url)
+        page.wait_for_selector(".tile.novel canvas")
+        view = page.evaluate("document.querySelector('.tile.novel').dataset.stream")
+        canvas = f'.tile[data-stream="{view}"] canvas'
+        _wait_frames(page, view, 3)
+        before = c.engine.last_images[view].copy()
+        page.drag(canvas, 100, 0)
+        deadline = time.monotonic() + 10
+        producer = c.engine.producer
+        while producer.novel_views[view]["yaw_deg"] == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)  # the page sends the pose at most every 50 ms: let the last one land
+        pose = producer.novel_views[view]
+        assert pose["yaw_deg"] == pytest.approx(20.0, abs=0.5), pose
+        assert pose["pitch_deg"] == pytest.approx(0.0, abs=0.5), pose
+        # a listener on window runs after the canvas's own: it sees whether the page cancelled the scroll
+        page.evaluate(
+            "() => window.addEventListener('wheel', (e) => { window.__wheel = e.defaultPrevented; })"
+        )
+        page.wheel(canvas, 100)
+        while producer.novel_views[view]["x_m"] == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert producer.novel_views[view]["x_m"] == pytest.approx(-0.25), producer.novel_views[view]
+        assert page.evaluate("window.__wheel") is True, "the wheel over a novel view must not scroll the page"
+        _wait_frames(page, view, _frames(page, view) + 3)
+        after = c.engine.last_images[view]
+        changed = (abs(after.astype(int) - before.astype(int)).max(axis=2) > 40).mean()
+        assert changed > 0.05, f"only {changed:.2%} of {view} changed after turning it 20 degrees"
