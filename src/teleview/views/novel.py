@@ -162,36 +162,43 @@ def _push_colour(img, wgt):
     return out, ow
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _from_parents(coarse, coarse_w, r, c, ch):
+    """Bilinear mean of the known coarse parents of fine pixel (r, c): (weight sum, channel 0, 1, 2)."""
+    hc, wc = coarse_w.shape
+    yr = (r + 0.5) * 0.5 - 0.5
+    xc = (c + 0.5) * 0.5 - 0.5
+    r0 = int(np.floor(yr))
+    c0 = int(np.floor(xc))
+    sw = 0.0
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    for dr in range(2):
+        rr = r0 + dr
+        if rr < 0 or rr >= hc:
+            continue
+        for dc in range(2):
+            cc = c0 + dc
+            if cc < 0 or cc >= wc or coarse_w[rr, cc] <= 0:
+                continue
+            ws = (1.0 - abs(rr - yr)) * (1.0 - abs(cc - xc)) + 1e-3
+            sw += ws
+            a0 += ws * coarse[rr, cc, 0]
+            if ch > 1:
+                a1 += ws * coarse[rr, cc, 1]
+                a2 += ws * coarse[rr, cc, 2]
+    return sw, a0, a1, a2
+
+
 @njit(cache=True, nogil=True)
 def _pull_colour(img, wgt, coarse, coarse_w):
     h, w, ch = img.shape
-    hc, wc = coarse_w.shape
     for r in range(h):
-        yr = (r + 0.5) * 0.5 - 0.5
-        r0 = int(np.floor(yr))
         for c in range(w):
             if wgt[r, c] > 0:
                 continue
-            xc = (c + 0.5) * 0.5 - 0.5
-            c0 = int(np.floor(xc))
-            sw = 0.0
-            a0 = 0.0
-            a1 = 0.0
-            a2 = 0.0
-            for dr in range(2):
-                rr = r0 + dr
-                if rr < 0 or rr >= hc:
-                    continue
-                for dc in range(2):
-                    cc = c0 + dc
-                    if cc < 0 or cc >= wc or coarse_w[rr, cc] <= 0:
-                        continue
-                    ws = (1.0 - abs(rr - yr)) * (1.0 - abs(cc - xc)) + 1e-3
-                    sw += ws
-                    a0 += ws * coarse[rr, cc, 0]
-                    if ch > 1:
-                        a1 += ws * coarse[rr, cc, 1]
-                        a2 += ws * coarse[rr, cc, 2]
+            sw, a0, a1, a2 = _from_parents(coarse, coarse_w, r, c, ch)
             if sw > 0:
                 img[r, c, 0] = a0 / sw
                 if ch > 1:
@@ -225,32 +232,11 @@ def _level0_weights(known, depth, use_depth):
 def _pull_into_u8(out, known, coarse, coarse_w):
     """Fill the unknown pixels of ``out`` (uint8, in place) from the coarser level (bilinear, known parents)."""
     h, w, ch = out.shape
-    hc, wc = coarse_w.shape
     for r in range(h):
-        yr = (r + 0.5) * 0.5 - 0.5
-        r0 = int(np.floor(yr))
         for c in range(w):
             if known[r, c]:
                 continue
-            xc = (c + 0.5) * 0.5 - 0.5
-            c0 = int(np.floor(xc))
-            sw = 0.0
-            a0 = 0.0
-            a1 = 0.0
-            a2 = 0.0
-            for dr in range(2):
-                rr = r0 + dr
-                if rr < 0 or rr >= hc:
-                    continue
-                for dc in range(2):
-                    cc = c0 + dc
-                    if cc < 0 or cc >= wc or coarse_w[rr, cc] <= 0:
-                        continue
-                    ws = (1.0 - abs(rr - yr)) * (1.0 - abs(cc - xc)) + 1e-3
-                    sw += ws
-                    a0 += ws * coarse[rr, cc, 0]
-                    a1 += ws * coarse[rr, cc, 1]
-                    a2 += ws * coarse[rr, cc, 2]
+            sw, a0, a1, a2 = _from_parents(coarse, coarse_w, r, c, 3)
             if sw > 0:
                 out[r, c, 0] = np.uint8(min(255.0, a0 / sw + 0.5))
                 out[r, c, 1] = np.uint8(min(255.0, a1 / sw + 0.5))
