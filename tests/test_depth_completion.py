@@ -164,8 +164,8 @@ def test_bad_arguments_name_what_was_expected():
         complete(np.zeros((20, 30, 1), np.float32), img)
 
 
-@pytest.mark.parametrize("threads", [2, 3])
-def test_threads_split_rows_without_changing_the_result(motorcycle, threads):
+@pytest.mark.parametrize("threads,radius", [(2, 0), (3, 0), (2, 1)])
+def test_threads_split_rows_without_changing_the_result(motorcycle, threads, radius):
     """Guided completion over bands of rows in threads must equal the one-thread result bit for bit (the serial
     kernel is the oracle); the ignore mask is set on part of the image so that path is split too."""
     from teleview.depth import CompletionConfig
@@ -176,7 +176,7 @@ def test_threads_split_rows_without_changing_the_result(motorcycle, threads):
     sparse = np.where(sampled & valid, depth, 0).astype(np.float32)
     ignore = np.zeros(valid.shape, bool)
     ignore[100:220, 300:500] = True
-    serial = complete(sparse, left, config=CompletionConfig(threads=1), ignore_colour=ignore)
-    split = complete(sparse, left, config=CompletionConfig(threads=threads), ignore_colour=ignore)
+    serial = complete(sparse, left, config=CompletionConfig(threads=1, radius=radius), ignore_colour=ignore)
+    split = complete(sparse, left, config=CompletionConfig(threads=threads, radius=radius), ignore_colour=ignore)
     assert sparse.size >= 60_000  # large enough that level 0 is split
     np.testing.assert_array_equal(serial, split)

@@ -168,13 +168,14 @@ def _push_all(val, wgt, col, guide, ignore, v2, w2a, c2, g2, i2, r_lo, r_hi):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _pull(val, wgt, guide, ignore, coarse_val, coarse_ok, coarse_col, inv_sigma2, radius):
-    """Fill pixels without samples from the coarser level, weighting coarse cells by distance and colour."""
+def _pull(
+    val, wgt, guide, ignore, coarse_val, coarse_ok, coarse_col, inv_sigma2, radius, out, ok, r_lo, r_hi
+):
+    """Fill pixels without samples from the coarser level, weighting coarse cells by distance and colour.
+    Rows r_lo..r_hi, written into ``out`` (every pixel) and the zeroed ``ok``."""
     h, w = val.shape
     hc, wc = coarse_val.shape
-    out = np.empty((h, w), np.float32)
-    ok = np.zeros((h, w), np.uint8)
-    for r in range(h):
+    for r in range(r_lo, r_hi):
         for c in range(w):
             if wgt[r, c] > 0:
                 out[r, c] = val[r, c]
@@ -228,7 +229,6 @@ def _pull(val, wgt, guide, ignore, coarse_val, coarse_ok, coarse_col, inv_sigma2
                 ok[r, c] = 1
             else:
                 out[r, c] = 0.0
-    return out, ok
 
 
 _LUT_BINS = 4096
@@ -391,40 +391,13 @@ def _guided(
     cur_val = vals[top]
     cur_ok = (wgts[top] > 0).astype(np.uint8)
     cur_col = cols[top]
+    kernel, extra = (_pull_bilinear, lut) if cfg.radius == 0 else (_pull, int(cfg.radius))
     for lvl in range(top - 1, -1, -1):
-        if cfg.radius == 0:
-            hh, ww = vals[lvl].shape
-            new_val = np.empty((hh, ww), np.float32)
-            new_ok = np.zeros((hh, ww), np.uint8)
-            _by_rows(
-                _pull_bilinear,
-                hh,
-                ww,
-                nt,
-                vals[lvl],
-                wgts[lvl],
-                guides[lvl],
-                ignores[lvl],
-                cur_val,
-                cur_ok,
-                cur_col,
-                inv_sigma2,
-                lut,
-                new_val,
-                new_ok,
-            )
-        else:
-            new_val, new_ok = _pull(
-                vals[lvl],
-                wgts[lvl],
-                guides[lvl],
-                ignores[lvl],
-                cur_val,
-                cur_ok,
-                cur_col,
-                inv_sigma2,
-                cfg.radius,
-            )
+        hh, ww = vals[lvl].shape
+        new_val = np.empty((hh, ww), np.float32)
+        new_ok = np.zeros((hh, ww), np.uint8)
+        args = (vals[lvl], wgts[lvl], guides[lvl], ignores[lvl], cur_val, cur_ok, cur_col, inv_sigma2, extra)
+        _by_rows(kernel, hh, ww, nt, *args, new_val, new_ok)
         if lvl > 0:
             # coarse cells without samples inherit their colour from what filled them (their parent's samples)
             cur_col = _pull_colour(wgts[lvl], cols[lvl], cur_col, cur_ok)
