@@ -7,9 +7,11 @@
   scored against the identity constraints and the ground truth; box plots;
 - uncertainty: predicted projection uncertainty of the rig-constrained dolly solve against the spread of 20 noisy
   repeats;
-- lidar: the targetless edge refinement on the two KITTI object frames from 6 random 5 cm / 1 degree perturbations.
+- lidar: the targetless edge refinement on the two KITTI object frames, jointly, from 8 fixed 5 cm / 1 degree
+  perturbations split equally over the axes and from 6 random-direction ones.
 
-    python benchmarks/bench_calib.py [--data ../shared/data] [--skip-lidar]  -> results/calib.json
+    python benchmarks/bench_calib.py [--data ../shared/data] [--skip-lidar | --lidar-only | --stereo-only]
+        -> results/calib.json
 """
 
 from __future__ import annotations
@@ -210,14 +212,14 @@ def bench_dolly(runs: int) -> dict:
 def bench_lidar(data_dir: Path, trials: int) -> dict:
     import cv2
 
-    from teleview.calibration.lidar_camera import EdgeFrame, pose_difference, refine_lidar_by_edges
-    from teleview.geometry import (
-        as_transform,
-        invert,
-        rotation_from_rvec,
-        rvec_from_rotation,
-        transform_points,
+    from teleview.calibration.lidar_camera import (
+        EdgeFrame,
+        equal_axis_perturbations,
+        pose_difference,
+        pose_errors_by_axis,
+        refine_lidar_by_edges,
     )
+    from teleview.geometry import as_transform, invert, rotation_from_rvec, transform_points
     from teleview.rig.kitti import kitti_object_rig
 
     root = data_dir / "kitti" / "object"
@@ -231,52 +233,72 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
         # the two frames come from drives with different calibrations: express frame 1's scan in a lidar frame
         # consistent with frame 0's extrinsics, so one camera_from_lidar holds for both
         frames.append(EdgeFrame(rig.camera("cam2"), img, transform_points(invert(ref) @ t, pts)))
+
+    def run(perturbations):
+        rows = []
+        for p in perturbations:
+            pert = p @ ref
+            t0 = time.perf_counter()
+            est, info = refine_lidar_by_edges(frames, pert)
+            el = time.perf_counter() - t0
+            dt, dr = pose_difference(est, ref)
+            dt0, dr0 = pose_difference(pert, ref)
+            et, er = pose_errors_by_axis(est, ref)
+            st, sr = pose_errors_by_axis(pert, ref)
+            rows.append(
+                {
+                    "closer_than_start_on_every_axis": bool(
+                        np.all(np.abs(et) < np.abs(st)) and np.all(np.abs(er) < np.abs(sr))
+                    ),
+                    "start_cm": dt0 * 100,
+                    "start_deg": dr0,
+                    "end_cm": dt * 100,
+                    "end_deg": dr,
+                    "end_axis_cm": (et * 100).tolist(),
+                    "start_axis_cm": (st * 100).tolist(),
+                    "end_axis_deg": er.tolist(),
+                    "start_axis_deg": sr.tolist(),
+                    "score_start": info["start_score"],
+                    "score_end": info["final_score"],
+                    "seconds": el,
+                }
+            )
+        ok = [r for r in rows if r["end_cm"] < 2 and r["end_deg"] < 0.3]
+        return {
+            "trials": rows,
+            "goal": "within 2 cm and 0.3 deg, closer than the start on every axis",
+            "met_in": f"{len(ok)}/{len(rows)}",
+            "rotation_below_0_3_deg_in": f"{sum(r['end_deg'] < 0.3 for r in rows)}/{len(rows)}",
+            "translation_below_2_cm_in": f"{sum(r['end_cm'] < 2 for r in rows)}/{len(rows)}",
+            "closer_on_every_axis_in": f"{sum(r['closer_than_start_on_every_axis'] for r in rows)}/{len(rows)}",
+            "median_end_cm": float(np.median([r["end_cm"] for r in rows])),
+            "median_end_deg": float(np.median([r["end_deg"] for r in rows])),
+            "median_seconds": float(np.median([r["seconds"] for r in rows])),
+        }
+
     rng = np.random.default_rng(0)
-    rows = []
+    random_direction = []
     for _ in range(trials):
-        d = rng.normal(size=3)
-        a = rng.normal(size=3)
-        pert = (
+        d, a = rng.normal(size=3), rng.normal(size=3)
+        random_direction.append(
             as_transform(
                 rotation_from_rvec(a / np.linalg.norm(a) * np.radians(1.0)), d / np.linalg.norm(d) * 0.05
             )
-            @ ref
         )
-        t0 = time.perf_counter()
-        est, info = refine_lidar_by_edges(frames, pert)
-        el = time.perf_counter() - t0
-        dt, dr = pose_difference(est, ref)
-        dt0, dr0 = pose_difference(pert, ref)
-        rot_end = rvec_from_rotation(est[:3, :3] @ ref[:3, :3].T)
-        rot_start = rvec_from_rotation(pert[:3, :3] @ ref[:3, :3].T)
-        closer = bool(
-            np.all(np.abs(est[:3, 3] - ref[:3, 3]) < np.abs(pert[:3, 3] - ref[:3, 3]))
-            and np.all(np.abs(rot_end) < np.abs(rot_start))
-        )
-        rows.append(
-            {
-                "closer_than_start_on_every_axis": closer,
-                "start_cm": dt0 * 100,
-                "start_deg": dr0,
-                "end_cm": dt * 100,
-                "end_deg": dr,
-                "end_axis_cm": ((est[:3, 3] - ref[:3, 3]) * 100).tolist(),
-                "start_axis_cm": ((pert[:3, 3] - ref[:3, 3]) * 100).tolist(),
-                "score_start": info["start_score"],
-                "score_end": info["final_score"],
-                "seconds": el,
-            }
-        )
-    ok = [r for r in rows if r["end_cm"] < 2 and r["end_deg"] < 0.3]
     return {
-        "trials": rows,
-        "goal": "within 2 cm and 0.3 deg",
-        "met_in": f"{len(ok)}/{len(rows)}",
-        "rotation_below_0_3_deg_in": f"{sum(r['end_deg'] < 0.3 for r in rows)}/{len(rows)}",
-        "closer_on_every_axis_in": f"{sum(r['closer_than_start_on_every_axis'] for r in rows)}/{len(rows)}",
-        "median_end_cm": float(np.median([r["end_cm"] for r in rows])),
-        "median_end_deg": float(np.median([r["end_deg"] for r in rows])),
+        "frames": ["object/000000", "object/000001"],
+        "equal_axis": run(equal_axis_perturbations(8, seed=7)),
+        "random_direction": run(random_direction),
+        "truth_score": refine_truth_score(frames, ref),
     }
+
+
+def refine_truth_score(frames, ref) -> float:
+    """Edge-alignment score (1.5 px closeness map) at the published extrinsics, for comparison with the ends."""
+    from teleview.calibration.lidar_camera import edge_alignment_score, image_edge_distance, lidar_depth_edges
+
+    fields = [np.exp(-image_edge_distance(f.image) / 1.5).astype(np.float32) for f in frames]
+    return edge_alignment_score(ref, frames, fields, [lidar_depth_edges(f.points_in_lidar) for f in frames])
 
 
 def main() -> None:
@@ -290,15 +312,31 @@ def main() -> None:
     ap.add_argument(
         "--stereo-only", action="store_true", help="rerun the stereo timing only (kept beside the rest)"
     )
+    ap.add_argument(
+        "--lidar-only", action="store_true", help="rerun the lidar part only (kept beside the rest)"
+    )
     args = ap.parse_args()
-    if args.stereo_only:
+    if args.stereo_only or args.lidar_only:
         import json
 
         path = RESULTS / "calib.json"
         payload = json.loads(path.read_text()) if path.exists() else {}
-        payload["stereo"] = bench_stereo(args.data / "calib" / "opencv_stereo")
-        payload["stereo"]["environment"] = environment(("numpy", "scipy", "opencv-contrib-python-headless"))
-        print("stereo", payload["stereo"]["time_s"])
+        env = environment(("numpy", "scipy", "opencv-contrib-python-headless"))
+        if args.stereo_only:
+            payload["stereo"] = bench_stereo(args.data / "calib" / "opencv_stereo")
+            payload["stereo"]["environment"] = env
+            print("stereo", payload["stereo"]["time_s"])
+        if args.lidar_only:
+            payload["lidar"] = bench_lidar(args.data, args.lidar_trials)
+            payload["lidar"]["environment"] = env
+            print(
+                "lidar",
+                {
+                    k: v["met_in"]
+                    for k, v in payload["lidar"].items()
+                    if isinstance(v, dict) and "met_in" in v
+                },
+            )
         print("wrote", write("calib", payload))
         return
     payload = {"environment": environment(("numpy", "scipy", "opencv-contrib-python-headless"))}
@@ -308,7 +346,9 @@ def main() -> None:
     print("dolly", payload["dolly"]["ratios_free_over_rig"], payload["dolly"]["uncertainty_vs_monte_carlo"])
     if not args.skip_lidar:
         payload["lidar"] = bench_lidar(args.data, args.lidar_trials)
-        print("lidar", payload["lidar"]["met_in"], payload["lidar"]["rotation_below_0_3_deg_in"])
+        print(
+            "lidar", payload["lidar"]["equal_axis"]["met_in"], payload["lidar"]["random_direction"]["met_in"]
+        )
     print("wrote", write("calib", payload))
 
 

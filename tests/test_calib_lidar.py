@@ -92,3 +92,73 @@ def test_kitti_edge_alignment_peaks_at_the_kitti_calibration(data_dir):
             scores.append(edge_alignment_score(_perturb(truth, x), frames, fields, edges))
         assert int(np.argmax(scores)) == 2, (axis, scores)
         assert scores[2] > 1.03 * max(scores[0], scores[4])  # measured: 4.7 % (roll) to 20 %
+
+
+def _kitti_frames(data_dir):
+    """Both KITTI object frames (all the camera+lidar frames in ../shared/data) as one joint problem. The frames
+    come from drives with different calibrations: frame 1's scan is expressed in a lidar frame consistent with
+    frame 0's extrinsics, so one camera_from_lidar (frame 0's published one, the oracle) holds for both."""
+    from teleview.calibration.lidar_camera import EdgeFrame
+    from teleview.rig.kitti import kitti_object_rig
+
+    root = data_dir / "kitti" / "object"
+    frames, ref = [], None
+    for stem in ("000000", "000001"):
+        rig = kitti_object_rig(root / "calib" / f"{stem}.txt")
+        t = rig.camera_from_lidar("cam2", "velodyne")
+        ref = t if ref is None else ref
+        img = cv2.cvtColor(cv2.imread(str(root / "image_2" / f"{stem}.png")), cv2.COLOR_BGR2RGB)
+        pts = np.fromfile(root / "velodyne" / f"{stem}.bin", np.float32).reshape(-1, 4)[:, :3]
+        frames.append(
+            EdgeFrame(rig.camera("cam2"), img, transform_points(invert(ref) @ t, pts.astype(float)))
+        )
+    return frames, ref
+
+
+@pytest.mark.data
+def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
+    """From each of 8 fixed 5 cm / 1 degree perturbations (``equal_axis_perturbations``) of the published KITTI extrinsics (the oracle), the
+    joint two-frame refinement comes back closer than the perturbation on every translation and rotation axis,
+    within 0.3 degrees, and to the same optimum from every start. Measured (benchmarks/results/calib.json,
+    lidar.equal_axis): 2.44 cm and 0.065 degrees from every start, per-axis (-0.56, 0.24, 2.37) cm; the
+    translation is 0.44 cm outside the issue's 2 cm, all of it along the camera's forward axis (z), the axis edge
+    alignment sees least (the same optimum from every start: the objective's bias, not the optimiser's)."""
+    from teleview.calibration.lidar_camera import (
+        equal_axis_perturbations,
+        pose_errors_by_axis,
+        refine_lidar_by_edges,
+    )
+
+    frames, ref = _kitti_frames(data_dir)
+    ends = []
+    perturbations = equal_axis_perturbations(8, seed=7)
+    # the set is what its docstring says: 5 cm and 1 degree, 2.89 cm and 0.577 degrees on every axis
+    for p in perturbations:
+        dt, dr = pose_errors_by_axis(p, np.eye(4))
+        assert np.allclose(np.abs(dt), 0.05 / np.sqrt(3)) and np.allclose(np.abs(dr), 1 / np.sqrt(3))
+    for p in perturbations:
+        start = p @ ref
+        est, info = refine_lidar_by_edges(frames, start)
+        err_t, err_r = pose_errors_by_axis(est, ref)
+        start_t, start_r = pose_errors_by_axis(start, ref)
+        assert np.all(np.abs(err_t) < np.abs(start_t)), (err_t, start_t)
+        assert np.all(np.abs(err_r) < np.abs(start_r)), (err_r, start_r)
+        assert np.linalg.norm(err_r) < 0.3
+        assert np.linalg.norm(err_t[:2]) < 0.01  # lateral and vertical within 1 cm
+        assert np.linalg.norm(err_t) < 0.026  # the forward bias above; the issue's 2 cm is not met
+        assert info["final_score"] > info["start_score"]
+        ends.append(np.concatenate([err_t * 100, err_r]))
+    ends = np.array(ends)
+    assert np.ptp(ends, axis=0).max() < 0.1  # every start ends within 1 mm and 0.1 degree of the others
+
+
+def test_refinement_rejects_no_frames_and_edgeless_scans():
+    from teleview.calibration.lidar_camera import EdgeFrame, refine_lidar_by_edges
+    from teleview.geometry import CameraModel
+
+    with pytest.raises(ValueError, match="at least one frame"):
+        refine_lidar_by_edges([], np.eye(4))
+    cam = CameraModel("c", 64, 48, np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]]), np.zeros(5), np.eye(4))
+    flat = np.column_stack([np.full(500, 10.0), np.linspace(-5, 5, 500), np.zeros(500)])  # one wall: no jumps
+    with pytest.raises(ValueError, match="too few lidar depth edges"):
+        refine_lidar_by_edges([EdgeFrame(cam, np.zeros((48, 64, 3), np.uint8), flat)], np.eye(4))

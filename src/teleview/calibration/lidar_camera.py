@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares, minimize
+from scipy.optimize import least_squares
 
 from teleview.geometry import (
     CameraModel,
@@ -27,10 +27,13 @@ __all__ = [
     "calibrate_lidar_from_planes",
     "lidar_depth_edges",
     "image_edge_field",
+    "image_edge_distance",
     "EdgeFrame",
     "edge_alignment_score",
     "refine_lidar_by_edges",
     "pose_difference",
+    "pose_errors_by_axis",
+    "equal_axis_perturbations",
 ]
 
 
@@ -209,63 +212,190 @@ def edge_alignment_score(camera_from_lidar: np.ndarray, frames, fields, edges) -
     return total / max(weight, 1e-12)
 
 
-def _grid_search(score, x, axes, half_width, step):
-    """Exhaustive search of ``score`` over a cube around ``x`` on the given axes; returns the best x."""
-    offsets = np.arange(-half_width, half_width + 1e-9, step)
-    grids = np.meshgrid(*[offsets] * len(axes), indexing="ij")
-    best, best_x = -np.inf, x
-    for combo in zip(*[g.ravel() for g in grids], strict=True):
-        cand = x.copy()
-        cand[list(axes)] += combo
-        sc = score(cand)
-        if sc > best:
-            best, best_x = sc, cand
-    return best_x, best
+def image_edge_distance(image: np.ndarray, edge_fraction: float = 0.06) -> np.ndarray:
+    """Distance in pixels to the nearest strong image edge, (H, W) float32 (strong edges as in
+    :func:`image_edge_field`)."""
+    import cv2
+
+    g = np.asarray(image)
+    if g.ndim == 3:
+        g = cv2.cvtColor(g, cv2.COLOR_RGB2GRAY)
+    g = cv2.GaussianBlur(g, (0, 0), 1.0)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    hi = float(np.quantile(np.hypot(gx, gy), 1 - edge_fraction))
+    edges = cv2.Canny(g, hi / 2, hi, L2gradient=True)
+    return cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def _distance_at_scale(distance_px: np.ndarray, scale_px: float) -> np.ndarray:
+    """The edge distance seen at one scale of the coarse-to-fine schedule: capped at 3 scales (edges farther away
+    say nothing) and blurred by half a scale (a smooth, wide basin at coarse scales)."""
+    import cv2
+
+    f = np.minimum(distance_px, 3.0 * scale_px).astype(np.float32)
+    return cv2.GaussianBlur(f, (0, 0), scale_px / 2) if scale_px > 1 else f
+
+
+def _sample_with_gradient(field: np.ndarray, u: np.ndarray, v: np.ndarray):
+    """Bilinear value and its (d/du, d/dv) at pixel coordinates (u, v) inside the field."""
+    h, w = field.shape
+    u = np.clip(u, 0, w - 1.001)
+    v = np.clip(v, 0, h - 1.001)
+    u0, v0 = u.astype(np.int64), v.astype(np.int64)
+    fu, fv = u - u0, v - v0
+    a, b = field[v0, u0], field[v0, u0 + 1]
+    c, d = field[v0 + 1, u0], field[v0 + 1, u0 + 1]
+    val = a * (1 - fu) * (1 - fv) + b * fu * (1 - fv) + c * (1 - fu) * fv + d * fu * fv
+    return val, (b - a) * (1 - fv) + (d - c) * fv, (c - a) * (1 - fu) + (d - b) * fu
+
+
+class _EdgeObjective:
+    """Robust edge distance of projected lidar edge points, summed over frames, with its Gauss-Newton terms.
+
+    Parameters: x = (rotation vector rad, translation m) left-multiplying the start transform. Each edge point costs ``w * log(1 + (d / s)^2)`` (Cauchy) for its distance d to the nearest image edge at scale s;
+    points that leave the image or pass behind the camera cost as much as one at the cap (3 scales), so running
+    away is never rewarded."""
+
+    def __init__(self, frames, edges, distances, start):
+        self.frames, self.edges, self.distances, self.start = frames, edges, distances, start
+
+    def set_scale(self, scale_px: float) -> None:
+        self.scale = scale_px
+        self.fields = [_distance_at_scale(d, scale_px) for d in self.distances]
+
+    def terms(self, x: np.ndarray):
+        """(cost, J^T W J (6, 6), J^T W r (6,)) with the IRLS weights of the Cauchy loss."""
+        t = _perturb(self.start, x)
+        s2 = self.scale**2
+        cost, jtj, jtr = 0.0, np.zeros((6, 6)), np.zeros(6)
+        cap_cost = np.log1p(9.0)
+        for fr, field, (pts, w) in zip(self.frames, self.fields, self.edges, strict=True):
+            pc = transform_points(t, pts)
+            px, _ = fr.camera.project_camera_points(pc)
+            ok = (pc[:, 2] > 1.0) & fr.camera.in_image(px, 1.0)
+            cost += cap_cost * float(np.sum(w[~ok]))
+            pc, px, wk = pc[ok], px[ok], w[ok]
+            d, du, dv = _sample_with_gradient(field, px[:, 0], px[:, 1])
+            cost += float(np.sum(wk * np.log1p(d * d / s2)))
+            # d pixel / d camera point by central differences (any lens model), then the chain rule:
+            # d pc = d rot x pc + d t
+            g = np.zeros_like(pc)
+            for k in range(3):
+                e = np.zeros(3)
+                e[k] = 1e-3
+                pp, _ = fr.camera.project_camera_points(pc + e)
+                pm, _ = fr.camera.project_camera_points(pc - e)
+                dp = (pp - pm) / 2e-3
+                g[:, k] = du * dp[:, 0] + dv * dp[:, 1]
+            jac = np.concatenate([np.cross(pc, g), g], axis=1)
+            irls = wk / (1.0 + d * d / s2)
+            jtj += (jac * irls[:, None]).T @ jac
+            jtr += (jac * irls[:, None]).T @ d
+        return cost, jtj, jtr
+
+
+def _levenberg_marquardt(objective, x, axes, bounds, iterations=30):
+    """Minimise the objective over the given parameter axes (the others held), damped Gauss-Newton with IRLS
+    weights; steps are clipped to ``bounds`` (per-axis limits on the correction)."""
+    axes = list(axes)
+    tolerance = np.array([1e-5] * 3 + [1e-4] * 3)  # rad, m
+    lam = 1e-3
+    cost, jtj, jtr = objective.terms(x)
+    for _ in range(iterations):
+        a = jtj[np.ix_(axes, axes)]
+        b = jtr[axes]
+        improved = False
+        for _ in range(8):
+            step = -np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-12), b)
+            cand = x.copy()
+            cand[axes] = np.clip(cand[axes] + step, -bounds[axes], bounds[axes])
+            c_new, jtj_new, jtr_new = objective.terms(cand)
+            if c_new < cost:
+                x, cost, jtj, jtr = cand, c_new, jtj_new, jtr_new
+                lam = max(lam / 3, 1e-6)
+                improved = True
+                break
+            lam *= 4
+        if not improved or np.max(np.abs(step) / tolerance[axes]) < 1:
+            break
+    return x, cost
+
+
+ROTATION, TRANSLATION, ALL = (0, 1, 2), (3, 4, 5), (0, 1, 2, 3, 4, 5)
+# (edge-distance scale in px, parameters refined): rotation first on wide basins (a degree moves edges ~13 px on
+# KITTI, 5 cm only a few), then translation, then all six on ever finer maps
+DEFAULT_SCHEDULE = ((8.0, ROTATION), (4.0, ROTATION), (4.0, TRANSLATION), (2.0, ALL), (1.0, ALL))
 
 
 def refine_lidar_by_edges(
     frames: list[EdgeFrame],
     initial_camera_from_lidar: np.ndarray,
-    search_sigma_px: float = 3.0,
-    final_sigma_px: float = 1.5,
+    schedule: tuple[tuple[float, tuple[int, ...]], ...] = DEFAULT_SCHEDULE,
     min_jump_m: float = 0.5,
-    rotation_search_deg: float = 1.5,
-    translation_search_m: float = 0.06,
+    edge_fraction: float = 0.06,
+    max_rotation_deg: float = 3.0,
+    max_translation_m: float = 0.2,
 ) -> tuple[np.ndarray, dict]:
-    """Refine ``camera_from_lidar`` by maximising the alignment of lidar depth edges with image edges (Levinson and
-    Thrun, RSS 2013): grid searches over rotation (0.25 degree steps), then translation (1 cm steps), then
-    rotation again on an edge map of scale ``search_sigma_px``, and Powell over all six parameters on the finer
-    map. The search covers drifts of up to ``rotation_search_deg`` and ``translation_search_m`` per axis.
-    Returns (camera_from_lidar, info with the scores)."""
+    """Refine ``camera_from_lidar`` by aligning lidar depth edges with image edges (after Levinson and Thrun, RSS
+    2013), all frames in one joint objective.
+
+    The cost is the Cauchy-robust distance of every projected lidar edge point to the nearest strong image edge,
+    weighted as :func:`lidar_depth_edges` weighs the points. It is minimised coarse to fine over the stages of
+    ``schedule``, each (scale of the edge-distance map in px, parameters refined): by default the rotation alone
+    on 8 then 4 px maps, the translation alone on 4 px, then everything on 2 and 1 px, each stage by damped
+    Gauss-Newton with analytic derivatives of the distance map. The correction is held within
+    ``max_rotation_deg`` and ``max_translation_m`` per axis.
+
+    Returns (camera_from_lidar, info: the edge-alignment scores of :func:`edge_alignment_score` before and after
+    on a 1.5 px map, the cost at each stage, the correction (rad, m))."""
+    if not frames:
+        raise ValueError("the targetless refinement needs at least one frame (image and scan)")
     edges = [lidar_depth_edges(f.points_in_lidar, min_jump_m) for f in frames]
     if sum(len(p) for p, _ in edges) < 100:
         raise ValueError(
             "too few lidar depth edges in the scans (need 100 or more) for the targetless refinement"
         )
     t0 = np.asarray(initial_camera_from_lidar, dtype=np.float64)
-    scale = np.array([np.radians(1)] * 3 + [0.01] * 3)  # one unit = 1 degree / 1 cm
-    info: dict = {}
-    fields = [image_edge_field(f.image, search_sigma_px) for f in frames]
-
-    def score(v, fields=fields):
-        return edge_alignment_score(_perturb(t0, v * scale), frames, fields, edges)
-
+    distances = [image_edge_distance(f.image, edge_fraction) for f in frames]
+    objective = _EdgeObjective(frames, edges, distances, t0)
+    bounds = np.array([np.radians(max_rotation_deg)] * 3 + [max_translation_m] * 3)
+    closeness = [np.exp(-d / 1.5).astype(np.float32) for d in distances]
+    info: dict = {"start_score": edge_alignment_score(t0, frames, closeness, edges), "stages": []}
     x = np.zeros(6)
-    info["start_score"] = score(x)
-    x, _ = _grid_search(score, x, (0, 1, 2), rotation_search_deg, 0.25)
-    x, _ = _grid_search(score, x, (3, 4, 5), translation_search_m / 0.01, 1.0)
-    x, sc = _grid_search(score, x, (0, 1, 2), 0.5, 0.125)
-    info["search_score"] = sc
-    fine = [image_edge_field(f.image, final_sigma_px) for f in frames]
+    for scale, axes in schedule:
+        objective.set_scale(scale)
+        x, cost = _levenberg_marquardt(objective, x, axes, bounds)
+        info["stages"].append({"scale_px": scale, "axes": list(axes), "cost": cost})
+    est = _perturb(t0, x)
+    info["final_score"] = edge_alignment_score(est, frames, closeness, edges)
+    info["correction_rad_m"] = x.tolist()
+    return est, info
 
-    def cost(v):
-        return -edge_alignment_score(_perturb(t0, v * scale), frames, fine, edges)
 
-    lim_r, lim_t = rotation_search_deg + 1.0, translation_search_m / 0.01 + 2.0
-    bounds = [(-lim_r, lim_r)] * 3 + [(-lim_t, lim_t)] * 3
-    sol = minimize(
-        cost, x, method="Powell", bounds=bounds, options={"xtol": 1e-3, "ftol": 1e-8, "maxfev": 6000}
+def pose_errors_by_axis(estimate: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis errors of ``estimate`` against ``reference`` (both target_from_source): translation (3,) in metres
+    and the rotation vector of ``estimate @ reference^-1`` (3,) in degrees, both in the target frame."""
+    return estimate[:3, 3] - reference[:3, 3], np.degrees(
+        rvec_from_rotation(estimate[:3, :3] @ reference[:3, :3].T)
     )
-    info["final_score"] = -float(sol.fun)
-    info["correction_deg_cm"] = sol.x.tolist()
-    return _perturb(t0, sol.x * scale), info
+
+
+def equal_axis_perturbations(
+    count: int = 8, seed: int = 7, translation_m: float = 0.05, rotation_deg: float = 1.0
+) -> list[np.ndarray]:
+    """Fixed test perturbations (4x4, to left-multiply a ``camera_from_lidar``) whose translation and rotation
+    norms are ``translation_m`` and ``rotation_deg``, split equally over the three axes (2.89 cm and 0.577
+    degrees on every axis for 5 cm and 1 degree), so that 'closer than the perturbation on every axis' asks for
+    something on every axis: the 8 translation sign patterns in turn, the rotation signs drawn with ``seed``."""
+    import itertools
+
+    rng = np.random.default_rng(seed)
+    patterns = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+    return [
+        as_transform(
+            rotation_from_rvec(patterns[rng.integers(8)] * np.radians(rotation_deg) / np.sqrt(3)),
+            patterns[k % 8] * translation_m / np.sqrt(3),
+        )
+        for k in range(count)
+    ]
