@@ -151,6 +151,17 @@ def test_keys_drive_the_vehicle_and_the_page_measures_control_latency():
         assert len(lat) >= 1 and all(0 < x < 5000 for x in lat), lat
         assert app.server.control_errors == 0
         assert page.inner_text("#control-latency") not in ("", "–")
+        # the preview draws only what changed: with the video at 15 Hz and the display at its own rate, an idle
+        # head draws one display frame per new video frame (software WebGL stays free between frames)
+        d0 = page.evaluate("window.immersive.summary()")
+        time.sleep(2.0)
+        d1 = page.evaluate("window.immersive.summary()")
+        shown = d1["display_frames"] - d0["display_frames"]
+        drawn = d1["rendered"] - d0["rendered"]
+        videos = d1["presented"] - d0["presented"]
+        assert videos >= 10, (videos, shown, drawn)
+        assert videos <= drawn <= videos + 2, (videos, drawn)
+        assert drawn < shown, (drawn, shown)  # display frames without a new video frame were not drawn
         # with a WebXR runtime that reports immersive-vr (a stand-in: no headset here) the page offers Enter VR
         xr_page = page.context.new_page()
         xr_page.add_init_script(

@@ -177,6 +177,7 @@ class ImmersiveServer(ConsoleServer):
         snap = super().snapshot()
         run = self.task.run
         rep = self.page_report
+        src = self.engine.source
         snap["task"] = {
             "viewpoint": self.task.viewpoint,
             "augmentation": self.task.augmentation,
@@ -187,6 +188,9 @@ class ImmersiveServer(ConsoleServer):
             "control_accepted": dict(self.control_accepted),
             "last_error": self.last_error,
             "page": {k: round(statistics.median(v), 2) for k, v in rep.items() if v},
+            "render_ms": round(statistics.median(src.render_ms), 2)
+            if getattr(src, "render_ms", None)
+            else None,
         }
         return snap
 

@@ -284,6 +284,8 @@ class TaskSource(Source):
         stereo = cam.__class__("stereo", 2 * cam.width, cam.height, k, cam.dist)
         self.rig = Rig("remote_task", {"stereo": CameraSpec(stereo, rate_hz)})
         self.finished = False
+        #: wall time of the last frames' tick + render of both eyes (ms)
+        self.render_ms: collections.deque[float] = collections.deque(maxlen=100)
         self._seq = 0
         self._next_s: float | None = None
         self._closed = False
@@ -311,8 +313,10 @@ class TaskSource(Source):
         # the next frame one period after this one; a slow render skips ticks instead of falling behind
         self._next_s = time.monotonic() + 1.0 / self.rate_hz
         t_ns = time.time_ns()
+        t0 = time.perf_counter()
         self.task.tick(t_ns)
         image = np.concatenate([self.task.render("left"), self.task.render("right")], axis=1)
+        self.render_ms.append((time.perf_counter() - t0) * 1e3)
         self._seq += 1
         return Frame(image, "stereo", t_ns, self._seq)
 

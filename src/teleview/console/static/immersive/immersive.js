@@ -35,9 +35,9 @@ const state = {
   frameStates: new Map(), shown: null, toMeasure: null,
   viewpoint: "overhead", augmentation: "A1", mode: "sbs", yaw: 0, pitch: 0,
   seq: 0, command: [0, 0], pendingInput: null, xrSupported: false, xr: false,
-  study: null, presented: 0, presentTimes: [], videoLatency: [], controlLatency: [], frameMs: [], renderMs: [], lastRaf: null,
+  study: null, presented: 0, presentTimes: [], videoLatency: [], controlLatency: [], controlLatencyNextFrame: [], lastDrawn: null, frameMs: [], renderMs: [], lastRaf: null,
   rejected: 0, errors: 0, arrival: [], decoded: [], controlSplit: [], video: null, stereoIndex: 0, skipped: 0,
-  dirty: true, rendered: 0, trace: new Map(), // capture_us -> where each stereo frame was when (server-clock ms): see traceOf()
+  dirty: true, rendered: 0, displayFrames: 0, trace: new Map(), // capture_us -> where each stereo frame was when (server-clock ms): see traceOf()
 };
 const nowServerMs = () => performance.timeOrigin + performance.now() + state.clockOffsetMs;
 
@@ -343,8 +343,18 @@ function onChunk(buf) {
 // -- the frame loop -----------------------------------------------------------------------------------------------
 function frame() {
   const t0 = performance.now();
+  state.displayFrames++;
   if (state.lastRaf !== null) push(state.frameMs, t0 - state.lastRaf);
   state.lastRaf = t0;
+  // the display frame after the one that drew: by now the compositor has taken the drawing (a conservative
+  // "on screen" time; the readouts use the end of the drawing frame, as they always have)
+  const last = state.lastDrawn;
+  if (last) {
+    state.lastDrawn = null;
+    const tr = state.trace.get(last.ts);
+    if (tr) tr.nextFrame = performance.timeOrigin + t0 + state.clockOffsetMs;
+    if (last.inputT !== null) push(state.controlLatencyNextFrame, t0 - last.inputT);
+  }
   pollGamepad();
   const [w, h] = [canvas.clientWidth, canvas.clientHeight];
   if (w !== state.cssSize?.[0] || h !== state.cssSize?.[1]) { state.cssSize = [w, h]; state.dirty = true; }
@@ -365,7 +375,9 @@ function frame() {
     // the frame state's t_ns is the exact capture time (the header's carries the engine's one-off clock offset)
     push(state.videoLatency, nowServerMs() - (m.fs ? m.fs.t_ns / 1e6 : m.ts / 1000));
     const p = state.pendingInput;
+    state.lastDrawn = { ts: m.ts, inputT: null };
     if (p && m.fs && m.fs.applied_seq >= p.seq && moved(m.fs.vehicle, p.vehicle)) {
+      state.lastDrawn.inputT = p.t;
       push(state.controlLatency, performance.now() - p.t);
       // where it went: input -> capture of the first frame showing it (server clock), capture -> this screen
       const inputServerMs = performance.timeOrigin + p.t + state.clockOffsetMs;
@@ -546,7 +558,7 @@ function showStudy(step) {
 window.immersive = {
   state, setViewpoint, setAugmentation, setMode,
   summary: () => ({
-    presented: state.presented, rendered: state.rendered, errors: state.errors, skipped: state.skipped, rejected: state.rejected, viewpoint: state.shown && state.shown.viewpoint,
+    presented: state.presented, rendered: state.rendered, display_frames: state.displayFrames, errors: state.errors, skipped: state.skipped, rejected: state.rejected, viewpoint: state.shown && state.shown.viewpoint,
     augmentation: state.augmentation, mode: state.mode, xr_supported: state.xrSupported,
     anchors: state.shown && state.shown.anchors, video_latency_ms: median(state.videoLatency),
     control_latency_ms: [...state.controlLatency], frame_ms: median(state.frameMs), render_ms: median(state.renderMs),
