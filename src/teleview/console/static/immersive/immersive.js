@@ -43,8 +43,12 @@ const nowServerMs = () => performance.timeOrigin + performance.now() + state.clo
 
 // -- three.js scene -----------------------------------------------------------------------------------------------
 const canvas = $("view");
-// no preserveDrawingBuffer: an undrawn display frame keeps showing the last drawing without a copy per frame
-const renderer = new THREE.WebGLRenderer({ canvas, antialias: false });
+// no preserveDrawingBuffer: an undrawn display frame keeps showing the last drawing without a copy per frame; no
+// depth or stencil buffer (nothing is depth tested: the spheres, the AR and the map are drawn in order)
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: false, depth: false, stencil: false });
+// Colour: the decoded video is already display sRGB, so its bytes pass through unconverted (textures NoColorSpace,
+// output "linear"): no sRGB decode and re-encode per pixel, which software WebGL pays dearly for
+renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
 // ?scale=0.5 renders the preview at half resolution (software WebGL on a small CPU); 1 by default
 const RENDER_SCALE = Math.max(0.25, Math.min(2, Number(params.get("scale")) || 1));
 renderer.setPixelRatio(RENDER_SCALE);
@@ -66,7 +70,7 @@ function eyeTexture(name, w, h) {
   const ctx = c.getContext("2d", { willReadFrequently: true }); // CPU-backed: no GPU read-back per upload
   ctx.fillStyle = "#202020"; ctx.fillRect(0, 0, w, h);
   const tex = new THREE.CanvasTexture(c);
-  tex.colorSpace = THREE.SRGBColorSpace;
+  tex.colorSpace = THREE.NoColorSpace; // display bytes, passed through (see outputColorSpace)
   tex.generateMipmaps = false;
   tex.minFilter = THREE.LinearFilter;
   return { canvas: c, ctx, tex };
@@ -76,7 +80,7 @@ function labelSprite(layer) {
   const c = document.createElement("canvas");
   c.width = 512; c.height = 96;
   const tex = new THREE.CanvasTexture(c);
-  tex.colorSpace = THREE.SRGBColorSpace;
+  tex.colorSpace = THREE.NoColorSpace;
   const sprite = new THREE.Sprite(new THREE.SpriteMaterial({ map: tex, depthTest: false, transparent: true }));
   sprite.renderOrder = 11;
   sprite.layers.set(layer);
@@ -119,7 +123,7 @@ function buildViews(task) {
 const hud = new THREE.Group();
 hud.matrixAutoUpdate = false;
 const gridCanvas = document.createElement("canvas"); gridCanvas.width = gridCanvas.height = 256;
-const gridTex = new THREE.CanvasTexture(gridCanvas); gridTex.colorSpace = THREE.SRGBColorSpace;
+const gridTex = new THREE.CanvasTexture(gridCanvas); gridTex.colorSpace = THREE.NoColorSpace;
 const gridPlane = new THREE.Mesh(new THREE.PlaneGeometry(0.32, 0.32), new THREE.MeshBasicMaterial({ map: gridTex, depthTest: false, transparent: true, opacity: 0.92 }));
 gridPlane.position.set(-0.42, -0.2, -1.2); gridPlane.renderOrder = 12; gridPlane.visible = false;
 hud.add(gridPlane);
@@ -253,8 +257,8 @@ function renderPreview() {
     const bw = canvas.width, bh = canvas.height;
     if (!rtL || rtL.width !== bw || rtL.height !== bh) {
       for (const rt of [rtL, rtR]) if (rt) rt.dispose();
-      rtL = new THREE.WebGLRenderTarget(bw, bh, { colorSpace: THREE.SRGBColorSpace });
-      rtR = new THREE.WebGLRenderTarget(bw, bh, { colorSpace: THREE.SRGBColorSpace });
+      rtL = new THREE.WebGLRenderTarget(bw, bh, { depthBuffer: false });
+      rtR = new THREE.WebGLRenderTarget(bw, bh, { depthBuffer: false });
     }
     for (const [eye, rt] of [["left", rtL], ["right", rtR]]) {
       cams[eye].aspect = w / h; cams[eye].updateProjectionMatrix();
