@@ -4,7 +4,9 @@ Firefox (128 and later) speaks WebDriver BiDi itself: ``firefox-esr --headless -
 the port it bound to ``WebDriverBiDiServer.json`` in the profile, and ``ws://127.0.0.1:PORT/session`` takes the
 W3C commands (``session.new``, ``browsingContext.navigate``, ``script.callFunction``, ``input.performActions``,
 ``browsingContext.captureScreenshot``; https://w3c.github.io/webdriver-bidi/). ``firefox_page()`` mirrors
-``console_harness.browser_page()``: a fresh profile, one page, its console messages collected.
+``console_harness.browser_page()``: a fresh profile, one page, its console messages collected; the page methods the
+console tests and benchmark use (goto, evaluate, wait_for_selector, inner_text, screenshot) take Playwright's
+arguments, so either browser can be handed to the same code.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import time
 from pathlib import Path
 
 FIREFOX = shutil.which("firefox-esr") or shutil.which("firefox")
+MISSING = "firefox-esr is not installed: run `make setup` (APT_PACKAGES installs Debian's firefox-esr)"
 
 # A test profile: no first-run pages, no updates, telemetry or remote settings, BiDi only (no CDP). The remote
 # agent adds its own recommended automation prefs on top (remote.prefs.recommended).
@@ -61,9 +64,7 @@ class BidiError(RuntimeError):
 
 def firefox_version() -> str:
     if FIREFOX is None:
-        raise FileNotFoundError(
-            "firefox-esr is not installed: run `make setup` (it installs Debian's firefox-esr)"
-        )
+        raise FileNotFoundError(MISSING)
     out = subprocess.run([FIREFOX, "--version"], capture_output=True, text=True, timeout=30).stdout
     return out.strip()
 
@@ -73,9 +74,7 @@ class FirefoxPage:
 
     def __init__(self, viewport=(1600, 900), prefs=None):
         if FIREFOX is None:
-            raise FileNotFoundError(
-                "firefox-esr is not installed: run `make setup` (it installs Debian's firefox-esr)"
-            )
+            raise FileNotFoundError(MISSING)
         self.viewport = viewport
         self.prefs = {**PREFS, **(prefs or {})}
         self.console_messages: list[str] = []
@@ -147,7 +146,11 @@ class FirefoxPage:
         if self._thread.is_alive():
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(timeout=10)
+        if not self._thread.is_alive():
+            self._loop.close()
         if self._proc is not None:
+            if self._ws is None:  # never connected: nobody asked it to close
+                self._proc.terminate()
             try:
                 self._proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
@@ -246,8 +249,9 @@ class FirefoxPage:
                 )
             time.sleep(poll_s)
 
-    def wait_for_selector(self, selector: str, timeout_s: float = 30.0):
-        self.wait_for("(s) => document.querySelector(s) !== null", selector, timeout_s=timeout_s)
+    def wait_for_selector(self, selector: str, timeout: float = 30_000):
+        """Like Playwright's: ``timeout`` in milliseconds."""
+        self.wait_for("(s) => document.querySelector(s) !== null", selector, timeout_s=timeout / 1000)
 
     def inner_text(self, selector: str) -> str:
         return self.evaluate("(s) => document.querySelector(s).innerText", selector)
@@ -309,11 +313,13 @@ class FirefoxPage:
         if self.evaluate("(s) => document.querySelector(s).checked", selector) != checked:
             raise BidiError(f"clicking {selector} did not make it {'checked' if checked else 'unchecked'}")
 
-    def screenshot(self, path) -> bytes:
+    def screenshot(self, path=None) -> bytes:
+        """The viewport as PNG bytes, also written to ``path`` when given (like Playwright's)."""
         data = base64.b64decode(
             self.send("browsingContext.captureScreenshot", {"context": self.context})["data"]
         )
-        Path(path).write_bytes(data)
+        if path is not None:
+            Path(path).write_bytes(data)
         return data
 
 

@@ -14,7 +14,7 @@ import time
 
 import pytest
 from console_harness import RunningConsole
-from firefox_harness import FIREFOX, firefox_page
+from firefox_harness import FIREFOX, MISSING, firefox_page
 
 from teleview.sim import SimConfig, SimSource
 
@@ -30,9 +30,7 @@ def _sim_source():
 
 def _require_firefox():
     if FIREFOX is None:
-        pytest.fail(
-            "firefox-esr is not installed: run `make setup` (APT_PACKAGES installs Debian's firefox-esr)"
-        )
+        pytest.fail(MISSING)
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +93,7 @@ def test_firefox_page_shows_every_stream_advancing_with_a_latency_readout(firefo
         assert re.fullmatch(r"\d+(\.\d+)?", latency), latency
         assert float(latency) > 0
         assert page.inner_text("#status") == "live"
-        png = page.screenshot(artifacts_dir / "console_firefox.png")
+        png = page.screenshot(path=artifacts_dir / "console_firefox.png")
         assert (
             png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
         )  # a real picture of the page, not a blank
