@@ -250,11 +250,18 @@ def _pull_colour(xp, wgt, col, ccol):
     return xp.where((wgt > 0)[..., None], col, ccol[rr[:, None], cc[None, :]])
 
 
+_LUTS: dict[str, object] = {}
+
+
 def _colour_lut(xp):
-    """``completion._colour_lut``: (1 / (1 + q))^2 at q = i * range / bins, in float64, stored float32."""
-    q = np.arange(_LUT_BINS + 1) * (_LUT_RANGE / _LUT_BINS)
-    wc = 1.0 / (1.0 + q)
-    return xp.asarray((wc * wc).astype(_F32))
+    """``completion._colour_lut``: (1 / (1 + q))^2 at q = i * range / bins, in float64, stored float32; one copy
+    per array module (on the device for CuPy)."""
+    lut = _LUTS.get(xp.__name__)
+    if lut is None:
+        q = np.arange(_LUT_BINS + 1) * (_LUT_RANGE / _LUT_BINS)
+        wc = 1.0 / (1.0 + q)
+        lut = _LUTS[xp.__name__] = xp.asarray((wc * wc).astype(_F32))
+    return lut
 
 
 def _guided(xp, s, image, cfg: CompletionConfig, ignore):

@@ -75,9 +75,9 @@ def _splat_keys(xp, grid, depth, skip, rot, trans, cam: CameraModel, src_f: floa
     x = (g[:, 0] * z32).astype(np.float64)
     y = (g[:, 1] * z32).astype(np.float64)
     z = z32.astype(np.float64)
-    px = rot[0, 0] * x + rot[0, 1] * y + rot[0, 2] * z + trans[0]
-    py = rot[1, 0] * x + rot[1, 1] * y + rot[1, 2] * z + trans[1]
-    pz = rot[2, 0] * x + rot[2, 1] * y + rot[2, 2] * z + trans[2]
+    px = rot[0][0] * x + rot[0][1] * y + rot[0][2] * z + trans[0]
+    py = rot[1][0] * x + rot[1][1] * y + rot[1][2] * z + trans[1]
+    pz = rot[2][0] * x + rot[2][1] * y + rot[2][2] * z + trans[2]
     front = pz > near
     src, z, px, py, pz = src[front], z[front], px[front], py[front], pz[front]
     u = cam.fx * px / pz + cam.cx
@@ -305,8 +305,8 @@ def render(
             _device_grid(xp, src_cam, hs, ws),
             d,
             sk,
-            t[:3, :3],
-            t[:3, 3],
+            [[float(v) for v in row] for row in t[:3, :3]],  # Python floats: host scalars for any xp
+            [float(v) for v in t[:3, 3]],
             camera,
             src_cam.fx * ws / src_cam.width,
             int(config.max_splat_radius_px),
