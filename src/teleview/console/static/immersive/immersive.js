@@ -407,12 +407,27 @@ function keyCommand() {
   return [Math.max(-1, Math.min(1, t)), Math.max(-1, Math.min(1, s))];
 }
 let gamepadCommand = [0, 0];
-function pollGamepad() {
-  const pads = navigator.getGamepads ? navigator.getGamepads() : [];
-  const pad = [...pads].find((p) => p && p.connected);
-  if (!pad) { gamepadCommand = [0, 0]; return; }
+// Stick -> [throttle, steer]: forward and left positive, a dead zone of 0.12. In a WebXR session the controllers'
+// thumbsticks (xr-standard mapping: axes 2 and 3; a headset's controllers are not in navigator.getGamepads()),
+// otherwise the first connected Gamepad API pad's left stick (standard mapping: axes 0 and 1).
+function stickCommand() {
   const dz = (x) => (Math.abs(x) < 0.12 ? 0 : Math.max(-1, Math.min(1, x)));
-  const cmd = [dz(-(pad.axes[1] || 0)), dz(-(pad.axes[0] || 0))];
+  const session = state.xr ? renderer.xr.getSession() : null;
+  if (session) {
+    for (const src of session.inputSources) {
+      const g = src.gamepad;
+      if (!g || g.mapping !== "xr-standard" || g.axes.length < 4) continue;
+      const cmd = [dz(-g.axes[3]), dz(-g.axes[2])];
+      if (cmd[0] || cmd[1]) return cmd;
+    }
+  }
+  const pads = navigator.getGamepads ? navigator.getGamepads() : [];
+  const pad = [...pads].find((p) => p && p.connected && p.mapping !== "xr-standard");
+  if (!pad) return [0, 0];
+  return [dz(-(pad.axes[1] || 0)), dz(-(pad.axes[0] || 0))];
+}
+function pollGamepad() {
+  const cmd = stickCommand();
   if (cmd[0] !== gamepadCommand[0] || cmd[1] !== gamepadCommand[1]) { gamepadCommand = cmd; sendDrive(); }
 }
 function sendDrive() {
