@@ -28,7 +28,7 @@ from .pipelines import Codec, encoder_desc
 from .supervisor import Supervisor
 from .topology import load_topology
 
-__all__ = ["BenchConfig", "run_bench", "run_baseline", "plot_cumulative", "STAGES"]
+__all__ = ["BenchConfig", "run_bench", "run_baseline", "plot_cumulative", "STAGES", "StallProbe"]
 
 #: stage order for the cumulative figure (capture is 0 by definition)
 STAGES = ["encoded", "cloud_in", "cloud_out", "depayloaded", "decoded", "delivered"]
@@ -45,6 +45,47 @@ class BenchConfig:
     transcode: bool = False
     warmup_s: float = 2.0
     bitrate_kbps: int = 4000
+
+
+class StallProbe:
+    """How late this machine wakes a sleeping thread, sampled every ``period_s`` while a run goes on: an oracle
+    for the load other sessions put on a shared machine (a late wake-up delays every node's threads alike, and no
+    setting of ours can remove it)."""
+
+    def __init__(self, period_s: float = 0.01):
+        import threading
+
+        self.period_s = period_s
+        self.late_ms: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="stall-probe", daemon=True)
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            t = time.monotonic_ns()
+            time.sleep(self.period_s)
+            self.late_ms.append((time.monotonic_ns() - t) / 1e6 - self.period_s * 1e3)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(timeout=1)
+
+    def summary(self) -> dict:
+        a = np.asarray(self.late_ms)
+        if a.size == 0:
+            return {"n": 0}
+        return {
+            "n": int(a.size),
+            "late_ms_median": float(np.median(a)),
+            "late_ms_p99": float(np.percentile(a, 99)),
+            "late_ms_max": float(a.max()),
+            "stalls_over_20ms": int((a > 20).sum()),
+            "stalled_ms_total": float(a[a > 20].sum()),
+        }
 
 
 def _free_ports(n: int) -> list[int]:
@@ -113,8 +154,13 @@ def _q(a) -> dict:
     }
 
 
-def run_bench(cfg: BenchConfig, workdir: str | Path | None = None, progress=None) -> dict:
-    """Run the topology for warm-up + ``seconds`` and return the result dictionary (see module docstring)."""
+def run_bench(
+    cfg: BenchConfig, workdir: str | Path | None = None, progress=None, env: dict[str, str] | None = None
+) -> dict:
+    """Run the topology for warm-up + ``seconds`` and return the result dictionary (see module docstring).
+
+    ``env``: environment additions for every node process (``PYTHONPATH`` of another revision's ``src`` runs
+    that revision's nodes: the benchmark's ``--before``)."""
     tmp = Path(workdir or tempfile.mkdtemp(prefix="teleview-bench-"))
     tmp.mkdir(parents=True, exist_ok=True)
     ports = _free_ports(2 * cfg.cameras)
@@ -125,7 +171,15 @@ def run_bench(cfg: BenchConfig, workdir: str | Path | None = None, progress=None
     extra = {n: ["--stages", "--tracer-log", str(logs / f"{n}.tracer")] for n in topo.nodes}
     logs.mkdir(exist_ok=True)
     load_before = os.getloadavg()
-    sup = Supervisor(topo, list(topo.nodes), log_dir=logs, restart=False, extra_args=extra)
+    sup = Supervisor(
+        topo,
+        list(topo.nodes),
+        log_dir=logs,
+        restart=False,
+        extra_args=extra,
+        extra_env={n: dict(env or {}) for n in topo.nodes},
+    )
+    probe = StallProbe()
     sup.start()
     try:
         # processes start slowly on a busy machine: the clock starts when every camera reaches the display
@@ -138,10 +192,11 @@ def run_bench(cfg: BenchConfig, workdir: str | Path | None = None, progress=None
             time.sleep(0.25)
         t_start = time.time_ns()
         t_end = time.monotonic() + cfg.warmup_s + cfg.seconds
-        while time.monotonic() < t_end:
-            if progress:
-                progress()
-            time.sleep(0.25)
+        with probe:
+            while time.monotonic() < t_end:
+                if progress:
+                    progress()
+                time.sleep(0.25)
         for n in topo.nodes:  # stop the cameras first and let the last frames arrive
             if topo.nodes[n].kind == "camera":
                 sup.procs[n].terminate()
@@ -205,6 +260,20 @@ def run_bench(cfg: BenchConfig, workdir: str | Path | None = None, progress=None
             tracer += summarize(recs, prefix=f"{n}/", skip=int(cfg.warmup_s * cfg.fps))
     decoded = [(stage_t[k]["decoded"] - k[1]) / 1e6 for k in keys if "decoded" in stage_t[k]]
     last_stats = disp_stats[-1]["stats"] if disp_stats else {}
+    # where the frames that left an encoder but never reached Python went (first and last ones matter: start-up
+    # and shutdown; the rest are counted by the display as receiver or consumer drops)
+    got = {(r["camera"], r["capture_ns"]) for r in received}
+    enc_caps = sorted(k[1] for k, v in stage_t.items() if "encoded" in v)
+    lost = sorted(k for k, v in stage_t.items() if "encoded" in v and k not in got)
+    lost_where = [
+        {
+            "camera": c,
+            "s_after_first_frame": round((cap - enc_caps[0]) / 1e9, 3),
+            "s_before_last_frame": round((enc_caps[-1] - cap) / 1e9, 3),
+            "stages_reached": sorted(stage_t[(c, cap)]),
+        }
+        for c, cap in lost[:50]
+    ]
     return {
         "config": asdict(cfg),
         "machine": machine_info(load_before, load_after),
@@ -219,6 +288,9 @@ def run_bench(cfg: BenchConfig, workdir: str | Path | None = None, progress=None
         "tracer_elements": tracer,
         "errors": errors,
         "display_stats": last_stats,
+        "frames_lost": len(lost),
+        "frames_lost_where": lost_where,
+        "machine_stalls": probe.summary(),
     }
 
 

@@ -22,6 +22,7 @@ from teleview.sensors import Frame, Source
 
 from . import capture_time
 from .gst import init
+from .keyframes import FeedbackSocket, force_keyframe
 from .pipelines import Codec, Link, add_capture_time_extension, sender_desc
 from .runner import Running
 
@@ -68,6 +69,8 @@ class CameraNode:
         self.clock_offset_ns: int | None = None
         self._replay_wall0 = None
         self._pipes: dict[str, Running] = {}
+        #: per camera: the socket its RTP goes out from, where receivers' keyframe requests come back (UDP only)
+        self._feedback: dict[str, FeedbackSocket] = {}
         self._sizes: dict[str, tuple[int, int]] = {}
         self._formats: dict[str, str] = {}
         self._pts0: int | None = None
@@ -98,6 +101,8 @@ class CameraNode:
         for p in self._pipes.values():
             p.stop(drain_from="src")  # frames already captured still go out
         self._pipes.clear()
+        for fb in self._feedback.values():
+            fb.close()
         if self.metadata is not None:
             self.metadata.close()
 
@@ -114,6 +119,8 @@ class CameraNode:
             "dropped": dict(self.dropped),
             "clock_offset_ns": self.clock_offset_ns,
             "scans_sent": self.scans_sent,
+            # RTCP keyframe requests per camera: received, honoured (keyframes forced), rate_limited, ...
+            "keyframe_requests": {cam: dict(fb.counts) for cam, fb in self._feedback.items()},
             "errors": [e for p in self._pipes.values() for e in p.errors] + self.errors,
             "warnings": {
                 f"{p.name}/{el}": {"count": n, "last": p.last_warning.get(el, "")}
@@ -253,6 +260,15 @@ class CameraNode:
 
         def setup(pipeline):
             add_capture_time_extension(pipeline)
+            net = pipeline.get_by_name("net")
+            if net is not None:  # RTP over UDP: receivers' keyframe requests come back to its socket
+                fb = FeedbackSocket(
+                    f"{self.name}-{cam}",
+                    lambda: force_keyframe(pipeline.get_by_name("enc")),
+                    ssrc=lambda: rtp_ssrc(pipeline.get_by_name("pay")),
+                )
+                fb.attach(net)
+                self._feedback[cam] = fb
             if self.stage_log is not None:
                 _probe(pipeline.get_by_name("enc"), "encoded", cam, self.stage_log)
 
@@ -268,6 +284,13 @@ class CameraNode:
             ", ".join(f"{lk.protocol}://{lk.host}:{lk.port}" for lk in self.outputs[cam]),
         )
         return pipe
+
+
+def rtp_ssrc(payloader) -> int | None:
+    """The SSRC a running RTP payloader stamps (None before its first packet)."""
+    st = payloader.get_property("stats")
+    v = st.get_value("ssrc") if st is not None else None
+    return int(v) if v is not None else None
 
 
 def _probe(element, stage: str, camera: str, stage_log, *, pad: str = "src", from_rtp: bool = False) -> None:

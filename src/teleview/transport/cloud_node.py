@@ -11,10 +11,12 @@ import logging
 from dataclasses import dataclass, field
 
 from . import capture_time
-from .camera_node import _probe
+from .camera_node import _probe, rtp_ssrc
 from .gst import init
 from .guard import RtpGuard
+from .keyframes import FeedbackSocket, KeyframeRequester, force_keyframe
 from .pipelines import (
+    RX_QUEUE_FRAMES,
     Codec,
     Link,
     add_capture_time_extension,
@@ -49,7 +51,8 @@ class Route:
 
 
 def route_desc(route: Route, decoder: Codec = Codec()) -> tuple[str, list[str]]:
-    """The pipeline description of one route and the names of its payloaders."""
+    """The pipeline description of one route and the names of its payloaders (branch i: ``pay{i}``, its UDP
+    sink ``net{i}``, and when it transcodes ``dec{i}`` and ``enc{i}``)."""
     groups: dict[Transcode | None, list[Link]] = {}
     for link, tc in route.outputs:
         groups.setdefault(tc, []).append(link)
@@ -71,7 +74,13 @@ def route_desc(route: Route, decoder: Codec = Codec()) -> tuple[str, list[str]]:
     head = receiver_src_desc(route.input, parse=False)
     if len(branches) == 1:
         return f"{head} ! {branches[0]}", pays
-    body = " ".join(f"t. ! queue max-size-buffers=4 leaky=downstream ! {b}" for b in branches)
+    # each branch behind its own queue (a slow transcode never holds up a relay); frames it drops are counted
+    # (``receiver_dropped``) like the receiver queue's
+    body = " ".join(
+        f"t. ! queue name=tq{i} max-size-buffers={RX_QUEUE_FRAMES} max-size-bytes=0 max-size-time=0 "
+        f"leaky=downstream ! {b}"
+        for i, b in enumerate(branches)
+    )
     return f"{head} ! tee name=t {body}", pays
 
 
@@ -83,22 +92,55 @@ class CloudNode:
         self._pipes: dict[str, Running] = {}
         self.receiver_dropped: dict[str, int] = {}
         self._guards: dict[str, RtpGuard] = {}
+        #: per camera: RTCP PLI to the camera node on loss (and on the subscribers' requests when relaying)
+        self._keyframes: dict[str, KeyframeRequester] = {}
+        #: per (camera, branch): the socket each output sends from, where subscribers' requests come back
+        self._feedback: dict[tuple[str, int], FeedbackSocket] = {}
 
     def _overrun(self, cam: str) -> None:
         self.receiver_dropped[cam] = self.receiver_dropped.get(cam, 0) + 1
+        if cam in self._keyframes:
+            self._keyframes[cam].request("overrun")
+
+    def _downstream_request(self, cam: str, pipeline, branch: int, transcode: bool) -> None:
+        """A subscriber asked for a keyframe: a transcoding branch makes one, a relay asks the camera."""
+        if transcode:
+            force_keyframe(pipeline.get_by_name(f"enc{branch}"))
+        elif cam in self._keyframes:
+            self._keyframes[cam].request("downstream")
 
     def start(self) -> CloudNode:
         init()
         for route in self.routes:
             desc, pays = route_desc(route, self.decoder)
 
-            def setup(pipeline, pays=pays, cam=route.camera):
+            def setup(pipeline, pays=pays, cam=route.camera, route=route):
                 for p in pays:
                     add_capture_time_extension(pipeline, p)
                 # exact capture times on every hop: undo this hop's 1 ns truncation before re-sending
                 capture_time.restore_on(pipeline.get_by_name("depay"))
                 pipeline.get_by_name("rxq").connect("overrun", lambda _q, c=cam: self._overrun(c))
+                for i in range(len(pays)):
+                    tq = pipeline.get_by_name(f"tq{i}")
+                    if tq is not None:
+                        tq.connect("overrun", lambda _q, c=cam: self._overrun(c))
                 self._guards[cam] = RtpGuard(pipeline.get_by_name("jb").get_static_pad("sink"))
+                if route.input.protocol == "udp":
+                    self._keyframes[cam] = KeyframeRequester(
+                        pipeline.get_by_name("depay"), self._guards[cam], f"{self.name}-{cam}"
+                    )
+                for i, p in enumerate(pays):
+                    net = pipeline.get_by_name(f"net{i}")
+                    if net is None or net.get_factory().get_name() != "multiudpsink":
+                        continue
+                    tc = pipeline.get_by_name(f"enc{i}") is not None
+                    fb = FeedbackSocket(
+                        f"{self.name}-{cam}-{i}",
+                        lambda c=cam, pl=pipeline, i=i, tc=tc: self._downstream_request(c, pl, i, tc),
+                        ssrc=lambda pl=pipeline, p=p: rtp_ssrc(pl.get_by_name(p)),
+                    )
+                    fb.attach(net)
+                    self._feedback[(cam, i)] = fb
                 if self.stage_log is not None:
                     _probe(pipeline.get_by_name("depay"), "cloud_in", cam, self.stage_log)
                     for p in pays:
@@ -127,6 +169,10 @@ class CloudNode:
         for p in self._pipes.values():
             p.stop()
         self._pipes.clear()
+        for k in self._keyframes.values():
+            k.close()
+        for fb in self._feedback.values():
+            fb.close()
 
     def __enter__(self):
         return self.start()
@@ -142,6 +188,10 @@ class CloudNode:
                 "lost_packets": int(st.get_value("num-lost") or 0),
                 "receiver_dropped": self.receiver_dropped.get(cam, 0),
                 "bad_packets": dict(self._guards[cam].counts) if cam in self._guards else {},
+                "keyframe_requests_sent": self._keyframes[cam].stats() if cam in self._keyframes else None,
+                "keyframe_requests_received": {
+                    i: dict(fb.counts) for (c, i), fb in self._feedback.items() if c == cam
+                },
                 "errors": list(pipe.errors),
             }
         return out

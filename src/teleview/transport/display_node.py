@@ -25,6 +25,7 @@ from . import capture_time
 from .camera_node import _probe
 from .gst import init
 from .guard import RtpGuard
+from .keyframes import KeyframeRequester
 from .pipelines import Codec, Link, decoder_desc, receiver_src_desc
 from .runner import Running
 from .srt_watch import SrtWatch
@@ -101,6 +102,7 @@ class DisplaySource(Source):
         self._pipes: dict[str, Running] = {}
         self._srt: dict[str, SrtWatch] = {}
         self._guards: dict[str, RtpGuard] = {}
+        self._keyframes: dict[str, KeyframeRequester] = {}
         for cam, link in self.inputs.items():
             self._pipes[cam] = Running(
                 receive_desc(link, codec), f"display-{cam}", lambda p, c=cam: self._setup(p, c)
@@ -108,6 +110,10 @@ class DisplaySource(Source):
 
     def _setup(self, pipeline, cam: str) -> None:
         self._guards[cam] = RtpGuard(pipeline.get_by_name("jb").get_static_pad("sink"))
+        if self.inputs[cam].protocol == "udp":  # loss -> RTCP PLI back to the sender (SRT retransmits itself)
+            self._keyframes[cam] = KeyframeRequester(
+                pipeline.get_by_name("depay"), self._guards[cam], f"display-{cam}"
+            )
         pipeline.get_by_name("rxq").connect("overrun", self._on_overrun, cam)
         t = threading.Thread(
             target=self._pull, args=(pipeline.get_by_name("sink"), cam), name=f"pull-{cam}", daemon=True
@@ -122,6 +128,8 @@ class DisplaySource(Source):
 
     def _on_overrun(self, _queue, cam: str) -> None:
         self.receiver_dropped[cam] += 1
+        if cam in self._keyframes:  # the decoder lost a reference frame: ask for a keyframe
+            self._keyframes[cam].request("overrun")
 
     def _pull(self, sink, cam: str) -> None:
         while not self._closing.is_set():
@@ -244,6 +252,8 @@ class DisplaySource(Source):
         for p in self._pipes.values():
             p.stop()
         self._pipes.clear()
+        for k in self._keyframes.values():
+            k.close()
 
     # -- health -----------------------------------------------------------------------------------------------
     def lost_packets(self, cam: str) -> int:
@@ -275,6 +285,8 @@ class DisplaySource(Source):
                 "receiver_dropped": self.receiver_dropped[cam],
                 "stream_warnings": sum(self._pipes[cam].warnings.values()) if cam in self._pipes else 0,
                 "bad_packets": dict(self._guards[cam].counts) if cam in self._guards else {},
+                # RTCP PLI sent to the sender: sent, suppressed (rate limit), no_sender, reasons
+                "keyframe_requests": self._keyframes[cam].stats() if cam in self._keyframes else None,
                 "srt_callers": self._srt[cam].connected if cam in self._srt else None,
                 "metadata_received": self.metadata.received if self.metadata is not None else None,
                 "errors": list(self._pipes[cam].errors) if cam in self._pipes else [],

@@ -21,12 +21,18 @@ _MIN = 12
 
 class RtpGuard:
     """Install on a source pad carrying RTP packets; ``counts`` by reason: 'not_rtp', 'truncated',
-    'payload_type', 'foreign_ssrc'; 'ssrc_changes' counts accepted sender changes."""
+    'payload_type', 'foreign_ssrc'; 'ssrc_changes' counts accepted sender changes.
+
+    ``sender``: the (host, port) the current SSRC's packets come from (read from udpsrc's address meta when the
+    gate locks onto it; None for SRT), where keyframe requests go (:mod:`.keyframes`)."""
 
     def __init__(self, pad, payload_type: int = 96, switch_after_s: float = 0.5):
         Gst = init()
         self.pt, self.switch_after_ns = payload_type, int(switch_after_s * 1e9)
         self.ssrc: int | None = None
+        self.sender: tuple[str, int] | None = None
+        #: time.monotonic_ns() when the gate locked onto the current sender
+        self.locked_ns: int | None = None
         self._last_ns = 0
         self.counts = {"not_rtp": 0, "truncated": 0, "payload_type": 0, "foreign_ssrc": 0, "ssrc_changes": 0}
         self._lock = threading.Lock()
@@ -42,8 +48,12 @@ class RtpGuard:
         buf = info.get_buffer()
         n = buf.get_size()
         head = buf.extract_dup(0, min(n, _MIN))
+        locked = self.ssrc
         reason = self.check(head, n)
         if reason is None:
+            if self.ssrc != locked:  # a new sender (rare): remember where it sends from
+                self.sender = _source_address(buf)
+                self.locked_ns = time.monotonic_ns()
             return self._ok
         with self._lock:
             self.counts[reason] += 1
@@ -68,4 +78,20 @@ class RtpGuard:
                     self.counts["ssrc_changes"] += 1
             self.ssrc = ssrc
         self._last_ns = now
+        return None
+
+
+def _source_address(buf) -> tuple[str, int] | None:
+    """The (host, port) udpsrc received ``buf`` from, or None (no address meta: not from udpsrc)."""
+    import gi
+
+    gi.require_version("GstNet", "1.0")
+    from gi.repository import GstNet
+
+    meta = GstNet.buffer_get_net_address_meta(buf)
+    if meta is None or meta.addr is None:
+        return None
+    try:
+        return meta.addr.get_address().to_string(), int(meta.addr.get_port())
+    except AttributeError:  # not an inet address
         return None

@@ -27,11 +27,17 @@ __all__ = [
     "pick_encoder",
 ]
 
-#: caps of every teleview video stream on the wire (H.264 in RTP, payload 96, capture time in extension id 1)
+#: caps of every teleview video stream on the wire (H.264 in RTP, payload 96, capture time in extension id 1;
+#: the receiver answers loss with RTCP PLI, RFC 4585 "nack pli": see :mod:`.keyframes`)
 RTP_CAPS = (
     "application/x-rtp,media=video,clock-rate=90000,encoding-name=H264,payload=96,"
-    f"extmap-{EXT_ID}=(string){EXT_URI}"
+    f"extmap-{EXT_ID}=(string){EXT_URI},rtcp-fb-nack-pli=(boolean)true"
 )
+
+#: encoded frames a receiver holds in front of its decoder before it drops the oldest (``receiver_dropped``): 10 at
+#: 25 fps is 400 ms, longer than the ~100 ms stalls of this shared 2-core VM under load, which emptied the old
+#: 5-frame queue; the decoder (about 20 x real time at 720p) catches up within a few frames
+RX_QUEUE_FRAMES = 10
 
 #: encoders teleview knows how to set for low latency; "auto" tries the hardware ones first
 ENCODERS = ("x264enc", "nvh264enc", "vaapih264enc", "v4l2h264enc")
@@ -48,6 +54,10 @@ class Codec:
     decoder: str = "avdec_h264"
     #: x264 speed preset (x264enc only)
     preset: str = "ultrafast"
+    #: x264enc rate-control buffer (VBV) in ms of the bitrate (x264enc only): it caps how much larger than the
+    #: average a frame may be, so a keyframe at 4 Mbit/s is at most 40 KB (80 ms) instead of 300 KB (x264enc's
+    #: default 600 ms); a keyframe that is 4 x a P-frame took 4 x the packets and delayed its frame ~16 ms
+    vbv_buf_ms: int = 80
 
 
 @dataclass(frozen=True)
@@ -81,7 +91,8 @@ def encoder_desc(codec: Codec, name: str = "enc") -> str:
         return (
             "videoconvert ! video/x-raw,format=I420 ! "
             f"x264enc name={name} tune=zerolatency speed-preset={codec.preset} bitrate={br} "
-            f"key-int-max={k} bframes=0 aud=false ! video/x-h264,profile=constrained-baseline"
+            f"key-int-max={k} bframes=0 aud=false vbv-buf-capacity={int(codec.vbv_buf_ms)} "
+            "! video/x-h264,profile=constrained-baseline"
         )
     if codec.encoder == "nvh264enc":
         return f"videoconvert ! nvh264enc name={name} preset=low-latency-hq zerolatency=true bitrate={br} gop-size={k} bframes=0"
@@ -164,10 +175,13 @@ def receiver_src_desc(link: Link, name: str = "rx", *, parse: bool = True) -> st
     jb_ms = link.latency_ms if link.protocol == "udp" else 0
     return (
         f"{src} ! rtpjitterbuffer name=jb latency={jb_ms} drop-on-latency=false do-lost=true "
-        "max-dropout-time=2000 ! rtph264depay name=depay "
-        # a starved decoder must not make the delay grow: beyond 5 frames waiting (200 ms at 25 fps) the oldest
-        # is dropped (counted); a count, not a time: timestamps jump at start-up and would drop the first keyframe
-        "! queue name=rxq leaky=downstream max-size-buffers=5 max-size-bytes=0 max-size-time=0"
+        # request-keyframe: on a gap in sequence numbers the depayloader asks upstream for a keyframe (an upstream
+        # GstForceKeyUnit event, turned into RTCP PLI by .keyframes.KeyframeRequester)
+        "max-dropout-time=2000 ! rtph264depay name=depay request-keyframe=true "
+        # a starved decoder must not make the delay grow: beyond RX_QUEUE_FRAMES waiting the oldest is dropped
+        # (counted, and a keyframe requested); a count, not a time: timestamps jump at start-up and would drop the
+        # first keyframe
+        f"! queue name=rxq leaky=downstream max-size-buffers={RX_QUEUE_FRAMES} max-size-bytes=0 max-size-time=0"
         + (" ! h264parse name=parse" if parse else "")
     )
 
@@ -175,7 +189,12 @@ def receiver_src_desc(link: Link, name: str = "rx", *, parse: bool = True) -> st
 def decoder_desc(codec: Codec, name: str = "dec") -> str:
     """H.264 in, decoded raw video out; slice threading only, so the decoder holds no frames back."""
     if codec.decoder == "avdec_h264":
-        return f"avdec_h264 name={name} thread-type=slice max-threads=2 output-corrupt=true max-errors=-1"
+        # a frame it cannot decode cleanly (corrupt data, a stream joined between keyframes) makes it ask upstream
+        # for a keyframe (GstForceKeyUnit -> RTCP PLI); meanwhile it keeps outputting concealed frames
+        return (
+            f"avdec_h264 name={name} thread-type=slice max-threads=2 output-corrupt=true max-errors=-1 "
+            "automatic-request-sync-points=true automatic-request-sync-point-flags=corrupt-output"
+        )
     return f"{codec.decoder} name={name}"
 
 
