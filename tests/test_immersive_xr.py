@@ -96,11 +96,8 @@ def test_webxr_session_in_an_emulated_headset_places_the_ar_per_eye_and_drives_b
         d0 = page.evaluate("window.immersive.summary()")
         time.sleep(1.5)
         d1 = page.evaluate("window.immersive.summary()")
-        drawn, videos = d1["rendered"] - d0["rendered"], d1["presented"] - d0["presented"]
-        assert drawn > videos + 5 and drawn >= 0.8 * (d1["display_frames"] - d0["display_frames"]), (
-            drawn,
-            videos,
-        )
+        drawn, shown = d1["rendered"] - d0["rendered"], d1["display_frames"] - d0["display_frames"]
+        assert shown > 10 and drawn >= shown - 1, (drawn, shown)
 
         task = app.server.task
         vp = task.viewpoints["overhead"]
