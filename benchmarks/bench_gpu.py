@@ -16,7 +16,9 @@ filter, projection, pierce-through, ground, occluder, stay on the CPU). Where ``
 field, the whole pipeline is also run with ``backend=--backend`` (default "gpu").
 
 Each GPU result is compared with the CPU one (completion: relative difference; novel views: PSNR), so a run on a
-GPU also checks CuPy's arithmetic against numba's.
+GPU also checks CuPy's arithmetic against numba's. On a GPU the same stages run a second time with the opt-in
+fused kernels (``depth.gpu.FUSED_KERNELS``: one kernel per pyramid level and per splat), timed and checked the same
+way (``gpu_fused_kernels``; an error there is recorded in ``fused_kernels_error`` and the run goes on).
 
 Writes benchmarks/results/gpu.json with commit, machine, GPU, versions and load average. Without a CUDA device
 the GPU path's array code runs with NumPy on the CPU: a correctness run, not a GPU timing; it then writes
@@ -96,54 +98,70 @@ def main(argv=None) -> None:
     pipe = ViewPipeline(drift.rig, cfg)
     cam_a = pipe.camera_a
 
-    rows = []
-    for i, (frames, scan) in enumerate(track(inputs, description="CPU pipeline + GPU stages")):
-        res = pipe.process(frames, scan)
-        work = pipe._work  # the per-scan inputs the pipeline just used (sparse depth, occluder masks)
-        row = {"cpu": dict(res.stage_ms), "gpu": {}, "gpu_device_only": {}, "agreement": {}}
+    def gpu_stages(frames, res, work, tag):
+        """Times (host arrays in and out; inputs on the device, result left there) and agreement with the CPU
+        of the GPU completion per camera and novel view per virtual camera, on the pipeline's inputs."""
+        t = {"complete": 0.0, "novel": 0.0, "complete_device_only": 0.0, "novel_device_only": 0.0}
+        agree = {}
         srcs = {}
-        t_complete = t_complete_dev = 0.0
         for name, dense_cpu in res.depths.items():
             dcam = pipe._depth_cams[name]
-            small = resize_to(
-                frames[name].image, dcam.height, dcam.width
-            )  # as the pipeline does, on the host
+            small = resize_to(frames[name].image, dcam.height, dcam.width)  # as the pipeline does (host)
             ignore = work["masks_small"].get(name) if name == cam_a else None
             sparse = work["sparse"][name]
             dense, ms = timed(dgpu.complete, sparse, small, ignore_colour=ignore)
-            t_complete += ms
+            t["complete"] += ms
             dev = [xp.asarray(a) for a in (sparse, small)] + [None if ignore is None else xp.asarray(ignore)]
-            sync()
             _, ms = timed(dgpu.complete, dev[0], dev[1], ignore_colour=dev[2], to_host=False)
-            t_complete_dev += ms
+            t["complete_device_only"] += ms
             r = np.abs(dense.astype(np.float64) - dense_cpu) / np.maximum(dense_cpu, 1e-6)
-            row["agreement"][f"complete_{name}_max_rel"] = float(r.max())
-            row["agreement"][f"complete_{name}_p9999_rel"] = float(np.quantile(r, 0.9999))
+            agree[f"{tag}complete_{name}_max_rel"] = float(r.max())
+            agree[f"{tag}complete_{name}_p9999_rel"] = float(np.quantile(r, 0.9999))
             srcs[name] = small
         dcam = pipe._depth_cams[cam_a]
         if res.augmented is not None:
             srcs[cam_a] = resize_to(res.augmented, dcam.height, dcam.width)
         skip = {n: m for n, m in work["masks_small"].items() if n != cam_a}
-        t_novel = t_novel_dev = 0.0
         dev_srcs = {n: xp.asarray(a) for n, a in srcs.items()}
         dev_depths = {n: xp.asarray(a) for n, a in res.depths.items()}
         dev_skip = {n: xp.asarray(a) for n, a in skip.items()}
         for vname, vcam in pipe.novel_cameras.items():
             out, ms = timed(vgpu.render, pipe.rig, srcs, res.depths, vcam, cfg.render, skip)
-            t_novel += ms
-            sync()
+            t["novel"] += ms
             _, ms = timed(
                 vgpu.render, pipe.rig, dev_srcs, dev_depths, vcam, cfg.render, dev_skip, to_host=False
             )
-            t_novel_dev += ms
+            t["novel_device_only"] += ms
             err = (out.image.astype(np.float64) - res.novel[vname]) ** 2
-            row["agreement"][f"novel_{vname}_psnr_vs_cpu_db"] = float(
+            agree[f"{tag}novel_{vname}_psnr_vs_cpu_db"] = float(
                 10 * np.log10(255.0**2 / max(err.mean(), 1e-12))
             )
-        row["gpu"] = {"complete": t_complete, "novel": t_novel}
-        row["gpu_device_only"] = {"complete": t_complete_dev, "novel": t_novel_dev}
+        return t, agree
+
+    rows = []
+    fused_error = None
+    for i, (frames, scan) in enumerate(track(inputs, description="CPU pipeline + GPU stages")):
+        res = pipe.process(frames, scan)
+        work = pipe._work  # the per-scan inputs the pipeline just used (sparse depth, occluder masks)
+        row = {"cpu": dict(res.stage_ms)}
+        row["gpu"], row["agreement"] = gpu_stages(frames, res, work, "")
+        if (
+            on_gpu and fused_error is None
+        ):  # the opt-in fused kernels, side by side (never run on a GPU before)
+            dgpu.FUSED_KERNELS = True
+            try:
+                row["gpu_fused"], agree = gpu_stages(frames, res, work, "fused_")
+                row["agreement"].update(agree)
+            except Exception as exc:  # reported, not fatal: the array path's numbers stand
+                fused_error = f"{type(exc).__name__}: {exc}"
+            finally:
+                dgpu.FUSED_KERNELS = False
         row["total_with_gpu_stages"] = (
-            res.stage_ms["total"] - res.stage_ms["complete"] - res.stage_ms["novel"] + t_complete + t_novel
+            res.stage_ms["total"]
+            - res.stage_ms["complete"]
+            - res.stage_ms["novel"]
+            + row["gpu"]["complete"]
+            + row["gpu"]["novel"]
         )
         if i >= args.warmup:
             rows.append(row)
@@ -178,10 +196,12 @@ def main(argv=None) -> None:
         "loadavg_1min_before_after": [load_before[0], os.getloadavg()[0]],
         "median_ms": {
             "cpu": {k: med(lambda r, k=k: r["cpu"][k]) for k in stages},
-            "gpu": {k: med(lambda r, k=k: r["gpu"][k]) for k in ("complete", "novel")},
-            "gpu_device_only": {
-                k: med(lambda r, k=k: r["gpu_device_only"][k]) for k in ("complete", "novel")
-            },
+            "gpu": {k: med(lambda r, k=k: r["gpu"][k]) for k in rows[0]["gpu"]},
+            "gpu_fused_kernels": (
+                {k: med(lambda r, k=k: r["gpu_fused"][k]) for k in rows[0]["gpu"]}
+                if all("gpu_fused" in r for r in rows)
+                else None
+            ),
             "pipeline_total_cpu": med(lambda r: r["cpu"]["total"]),
             "pipeline_total_with_gpu_stages": med(lambda r: r["total_with_gpu_stages"]),
         },
@@ -194,9 +214,10 @@ def main(argv=None) -> None:
             k: med(lambda r, k=k: r["cpu"][k]) / max(med(lambda r, k=k: r["gpu"][k]), 1e-9)
             for k in ("complete", "novel")
         },
+        "fused_kernels_error": fused_error,
         "agreement_worst": {
-            k: (min if k.endswith("_db") else max)(r["agreement"][k] for r in rows)
-            for k in rows[0]["agreement"]
+            k: (min if k.endswith("_db") else max)(r["agreement"][k] for r in rows if k in r["agreement"])
+            for k in rows[-1]["agreement"]
         },
         "targets": {"issue_gpu_ms_per_frame_1920x1080": 3.0, "thesis_gpu_ms": 50.0, "thesis_depth_ms": 37.0},
     }

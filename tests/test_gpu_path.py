@@ -425,3 +425,102 @@ def test_sim_depths_and_novel_views_as_on_the_cpu(sim_run):
     assert seen.mean() > 0.5
     b = vgpu.render(pipe.rig, srcs, res.depths, cam, pipe.config.render, skip, xp=np)
     assert psnr(b.image, img, seen) >= 28
+
+
+# -- the opt-in fused CUDA kernels (depth.gpu.FUSED_KERNELS) -------------------------------------------------------
+def _kernel_sources():
+    from teleview.depth import _cuda
+
+    return _cuda, _cuda.COMPLETION_SOURCE + vgpu.SPLAT_SOURCE
+
+
+def test_cuda_kernels_compile_with_nvrtc():
+    """Where CuPy and NVRTC are installed (not in the project's default install), the kernels compile for sm_90."""
+    pytest.importorskip("cupy")
+    compiler = pytest.importorskip("cupy.cuda.compiler")
+    _cuda, source = _kernel_sources()
+    try:
+        prog = compiler._NVRTCProgram(
+            _cuda.CUDA_PRELUDE + source, "kern.cu", (), (), name_expressions=None, method="ptx"
+        )
+        ptx, _ = prog.compile(("--fmad=false", "-arch=compute_90"))
+    except (OSError, RuntimeError, ImportError) as exc:  # NVRTC library not found: nothing to compile with
+        if type(exc).__name__ == "CompileException":
+            raise
+        pytest.skip(f"NVRTC not available: {exc}")
+    text = ptx.decode() if isinstance(ptx, bytes) else ptx
+    for name in ("tv_push_u8", "tv_push_f32", "tv_pull_u8", "tv_pull_f32", "tv_splat"):
+        assert f".entry {name}(" in text
+
+
+@pytest.fixture(scope="module")
+def host_kernels(tmp_path_factory):
+    """The CUDA sources compiled for this CPU (CUDA builtins shimmed, no fused multiply-add), as a launcher."""
+    import ctypes
+    import shutil
+    import subprocess
+
+    cxx = shutil.which("g++") or shutil.which("c++")
+    if cxx is None:
+        pytest.skip("no C++ compiler to build the kernels for the host")
+    _cuda, source = _kernel_sources()
+    folder = tmp_path_factory.mktemp("kernels")
+    (folder / "k.cpp").write_text(_cuda.HOST_PRELUDE + source)
+    subprocess.run(
+        [
+            cxx,
+            "-O1",
+            "-ffp-contract=off",
+            "-shared",
+            "-fPIC",
+            "-o",
+            str(folder / "k.so"),
+            str(folder / "k.cpp"),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    lib = ctypes.CDLL(str(folder / "k.so"))
+
+    def launch(src, name, n, args):
+        conv = []
+        for a in args:
+            if isinstance(a, np.ndarray):
+                assert a.flags.c_contiguous, name
+                conv.append(ctypes.c_void_p(a.ctypes.data))
+            elif isinstance(a, np.int32):
+                conv.append(ctypes.c_int(int(a)))
+            elif isinstance(a, np.float32):
+                conv.append(ctypes.c_float(float(a)))
+            elif isinstance(a, np.float64):
+                conv.append(ctypes.c_double(float(a)))
+            else:
+                raise TypeError(f"{name}: untyped kernel argument {a!r}")
+        getattr(lib, name)(*conv)
+
+    return launch
+
+
+def test_fused_kernels_on_the_host_give_the_array_results(
+    monkeypatch, host_kernels, motorcycle, motorcycle_rig
+):
+    """The fused path's plumbing (shapes, argument order and types) and kernel arithmetic, run on the CPU: the
+    CuPy launch is replaced by a call of the host build. Only the launch on a device is left untested."""
+    from teleview.depth import _cuda
+
+    left, _, _, _, _, _, sparse = motorcycle
+    rig, _, cam_r, _, _, dense = motorcycle_rig
+    array_depth = dgpu.complete(sparse, left, xp=np)
+    ignore = np.zeros(sparse.shape, bool)
+    ignore[120:260, 200:420] = True
+    array_ignored = dgpu.complete(sparse, left, ignore_colour=ignore, xp=np)
+    big = cam_r.scaled(1.5)  # splats of half-size 1
+    array_views = [vgpu.render(rig, {"left": left}, {"left": dense}, c, xp=np) for c in (cam_r, big)]
+    monkeypatch.setattr(_cuda, "launch", host_kernels)
+    monkeypatch.setattr(dgpu, "_fused", lambda xp: True)
+    np.testing.assert_array_equal(dgpu.complete(sparse, left, xp=np), array_depth)
+    np.testing.assert_array_equal(dgpu.complete(sparse, left, ignore_colour=ignore, xp=np), array_ignored)
+    for cam, ref in zip((cam_r, big), array_views, strict=True):
+        res = vgpu.render(rig, {"left": left}, {"left": dense}, cam, xp=np)
+        _same_render(ref, res)
+        np.testing.assert_array_equal(res.image, ref.image)

@@ -9,6 +9,8 @@ the very code a GPU would run and compare it with the numba/OpenCV implementatio
 - ``"guided"``: the colour-weighted push-pull in inverse depth of ``completion._guided``, written level by level
   as array operations with the same float32/float64 arithmetic and the same colour-weight table; it agrees with the
   numba kernels to float32 rounding (numba's fastmath may fuse or reorder a few float32 operations).
+- With CuPy and :data:`FUSED_KERNELS`, each level's push and pull is one fused kernel of the same arithmetic
+  (:mod:`teleview.depth._cuda`; compiled and host-checked in the tests, not yet run on a GPU).
 - ``"ipbasic"``: the same morphology as ``completion._ipbasic`` with ``ndimage`` filters in place of OpenCV's
   (grey dilation/erosion ignore the border like OpenCV's, median with replicated border, the 5x5 Gaussian with
   OpenCV's fixed sigma-0 taps 1-4-6-4-1 and reflect-101 border); equal to OpenCV up to float32 rounding.
@@ -35,6 +37,11 @@ __all__ = ["available", "array_module", "ndimage_of", "asnumpy", "complete"]
 
 _DEFAULT = CompletionConfig()
 _F32 = np.float32
+
+#: Opt-in: with CuPy, run each pyramid level's push and bilinear pull as one fused CUDA kernel
+#: (:mod:`teleview.depth._cuda`, the same arithmetic) instead of dozens of array operations. Off by default: the
+#: kernels are compiled and checked on the host in the tests, but have not run on a GPU yet.
+FUSED_KERNELS = False
 
 
 # -- choosing the array module ---------------------------------------------------------------------------------
@@ -264,6 +271,43 @@ def _colour_lut(xp):
     return lut
 
 
+def _fused(xp) -> bool:
+    return FUSED_KERNELS and xp is not np
+
+
+def _push_fused(xp, val, wgt, col, guide, ignore):
+    """:func:`_push` as one kernel (``_cuda.COMPLETION_SOURCE`` ``tv_push_*``)."""
+    from . import _cuda
+
+    h, w = val.shape
+    h2, w2 = (h + 1) // 2, (w + 1) // 2
+    v2, w2a = xp.empty((h2, w2), _F32), xp.empty((h2, w2), _F32)
+    c2, g2 = xp.empty((h2, w2, 3), _F32), xp.empty((h2, w2, 3), _F32)
+    i2 = xp.empty((h2, w2), np.uint8)
+    name = "tv_push_u8" if col.dtype == np.uint8 else "tv_push_f32"
+    col, guide = xp.ascontiguousarray(col), xp.ascontiguousarray(guide)
+    ints = tuple(np.int32(v) for v in (h, w, h2, w2))
+    _cuda.launch(
+        _cuda.COMPLETION_SOURCE, name, h2 * w2, (val, wgt, col, guide, ignore, *ints, v2, w2a, c2, g2, i2)
+    )
+    return v2, w2a, c2, g2, i2, bool((w2a > 0).all())
+
+
+def _pull_fused(xp, val, wgt, guide, ignore, cval, cok, ccol, inv_sigma2, lut):
+    """:func:`_pull_bilinear` as one kernel (``_cuda.COMPLETION_SOURCE`` ``tv_pull_*``)."""
+    from . import _cuda
+
+    h, w = val.shape
+    hc, wc = cval.shape
+    out, ok = xp.empty((h, w), _F32), xp.empty((h, w), np.uint8)
+    name = "tv_pull_u8" if guide.dtype == np.uint8 else "tv_pull_f32"
+    scale = _F32(inv_sigma2 * _LUT_BINS / _LUT_RANGE)
+    args = (val, wgt, xp.ascontiguousarray(guide), ignore, cval, cok, xp.ascontiguousarray(ccol), lut)
+    ints = tuple(np.int32(v) for v in (h, w, hc, wc))
+    _cuda.launch(_cuda.COMPLETION_SOURCE, name, h * w, (*args, *ints, scale, out, ok))
+    return out, ok
+
+
 def _guided(xp, s, image, cfg: CompletionConfig, ignore):
     ok = xp.isfinite(s) & (s > 0)
     x = xp.where(ok, s, _F32(1)).astype(np.float64)
@@ -271,8 +315,9 @@ def _guided(xp, s, image, cfg: CompletionConfig, ignore):
     wgt = ok.astype(_F32)
     ign = xp.zeros(s.shape, np.uint8) if ignore is None else _on(xp, ignore, np.bool_).astype(np.uint8)
     vals, wgts, cols, guides, ignores = [val], [wgt], [image], [image], [ign]
+    push = _push_fused if _fused(xp) else _push
     while min(vals[-1].shape) > 1:
-        v2, w2, c2, g2, i2, all_known = _push(xp, vals[-1], wgts[-1], cols[-1], guides[-1], ignores[-1])
+        v2, w2, c2, g2, i2, all_known = push(xp, vals[-1], wgts[-1], cols[-1], guides[-1], ignores[-1])
         vals.append(v2)
         wgts.append(w2)
         cols.append(c2)
@@ -289,7 +334,7 @@ def _guided(xp, s, image, cfg: CompletionConfig, ignore):
     for lvl in range(top - 1, -1, -1):
         args = (xp, vals[lvl], wgts[lvl], guides[lvl], ignores[lvl], cur_val, cur_ok, cur_col, inv_sigma2)
         if cfg.radius == 0:
-            new_val, new_ok = _pull_bilinear(*args, lut)
+            new_val, new_ok = (_pull_fused if _fused(xp) else _pull_bilinear)(*args, lut)
         else:
             new_val, new_ok = _pull_radius(*args, int(cfg.radius))
         if lvl > 0:

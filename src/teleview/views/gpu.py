@@ -18,6 +18,9 @@ arithmetic of :mod:`teleview.views.novel`'s numba kernels:
   level on a few percent of the filled pixels; at odd sizes OpenCV's general area resampling is written as weight
   matrices, equal to its rounding).
 
+With CuPy and ``teleview.depth.gpu.FUSED_KERNELS`` the splat is one kernel, :data:`SPLAT_SOURCE` (compiled and
+checked on the host in the tests, not yet run on a GPU).
+
 Source images of another size than their depth are resampled on the host with OpenCV (``_grids.resize_to``), as
 the CPU path does; the pipeline passes them at depth resolution already.
 """
@@ -28,6 +31,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from teleview.depth import gpu as _dgpu
 from teleview.depth.gpu import array_module, asnumpy
 from teleview.geometry import CameraModel
 from teleview.rig import Rig
@@ -106,6 +110,70 @@ def _splat_keys(xp, grid, depth, skip, rot, trans, cam: CameraModel, src_f: floa
                 ok &= rad >= m
             _scatter_min(xp, keys, (vv * wt + uu)[ok], key[ok])
     return n, keys
+
+
+SPLAT_SOURCE = r"""
+// novel._splat with the z-buffer keys of _splat_keys: one source pixel per i, its square of atomicMin writes
+extern "C" __global__ void tv_splat(const float* grid, const float* depth, const bool* skip, const double* m,
+                                    double fx, double fy, double cx, double cy, double kf, int max_rad,
+                                    double near_m, int hs, int ws, int ht, int wt,
+                                    unsigned long long* keys, int* count) {
+    TV_FOR_EACH(i, (long long)hs * ws) {
+        float z = depth[i];
+        if (!(z > 0.0f) || skip[i]) continue;
+        float x32 = grid[2 * i] * z, y32 = grid[2 * i + 1] * z;
+        double x = x32, y = y32, zz = z;
+        double px = m[0] * x + m[1] * y + m[2] * zz + m[3];
+        double py = m[4] * x + m[5] * y + m[6] * zz + m[7];
+        double pz = m[8] * x + m[9] * y + m[10] * zz + m[11];
+        if (!(pz > near_m)) continue;
+        double u = fx * px / pz + cx, v = fy * py / pz + cy;
+        if (u < -0.5 - max_rad || v < -0.5 - max_rad || u >= wt - 0.5 + max_rad || v >= ht - 0.5 + max_rad)
+            continue;
+        atomicAdd(count, 1);
+        int rad = (int)((kf * zz / pz) * 0.5 + 0.25);
+        if (rad > max_rad) rad = max_rad;
+        int ioff = max_rad + 64;
+        int ui = (int)(u + 0.5 + (double)ioff) - ioff, vi = (int)(v + 0.5 + (double)ioff) - ioff;
+        unsigned long long key = ((unsigned long long)__float_as_uint((float)pz) << 32) | (unsigned long long)i;
+        int v0 = max(vi - rad, 0), v1 = min(vi + rad + 1, ht), u0 = max(ui - rad, 0), u1 = min(ui + rad + 1, wt);
+        for (int vv = v0; vv < v1; ++vv)
+            for (int uu = u0; uu < u1; ++uu) atomicMin(&keys[(long long)vv * wt + uu], key);
+    }
+}
+"""
+
+
+def _splat_keys_fused(xp, grid, depth, skip, rot, trans, cam: CameraModel, src_f, max_rad: int, near: float):
+    """:func:`_splat_keys` as one kernel (:data:`SPLAT_SOURCE`; opt-in, see ``depth.gpu.FUSED_KERNELS``)."""
+    from teleview.depth import _cuda
+
+    hs, ws = depth.shape
+    m = xp.asarray(np.array([[*rot[k], trans[k]] for k in range(3)], np.float64).ravel())
+    keys = xp.full(cam.height * cam.width, _EMPTY, np.uint64)
+    count = xp.zeros(1, np.int32)
+    f64, i32 = np.float64, np.int32
+    args = (
+        xp.ascontiguousarray(grid, dtype=_F32),
+        xp.ascontiguousarray(depth, dtype=_F32),
+        xp.ascontiguousarray(skip, dtype=np.bool_),
+        m,
+        f64(cam.fx),
+        f64(cam.fy),
+        f64(cam.cx),
+        f64(cam.cy),
+        f64(cam.fx / src_f),
+        i32(max_rad),
+        f64(near),
+        i32(hs),
+        i32(ws),
+        i32(cam.height),
+        i32(cam.width),
+        keys,
+        count,
+    )
+    _cuda.launch(SPLAT_SOURCE, "tv_splat", hs * ws, args)
+    return int(count[0]), keys
 
 
 def _merge(xp, keys, colours, weights, rel: float, h: int, w: int):
@@ -300,7 +368,8 @@ def render(
             else xp.asarray(skip[name]).astype(np.bool_)
         )
         t = target_from_rig @ src_cam.world_from_camera
-        n, k = _splat_keys(
+        splat = _splat_keys_fused if _dgpu._fused(xp) else _splat_keys
+        n, k = splat(
             xp,
             _device_grid(xp, src_cam, hs, ws),
             d,
