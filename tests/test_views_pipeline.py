@@ -200,3 +200,49 @@ def test_two_threads_give_the_serial_result(drift, pipe):
             np.testing.assert_array_equal(a.depths[name], b.depths[name])
         assert a.counts == b.counts
         assert b.stage_ms["novel"] > 0 and b.stage_ms["occluder"] > 0
+
+
+def test_backend_choice_is_checked_and_auto_falls_back_to_the_cpu(drift):
+    from teleview.depth import gpu
+
+    assert not gpu.available()  # no CUDA on the test machine
+    assert ViewPipeline(drift.rig, PipelineConfig(backend="auto"), warm_up=False).backend == "cpu"
+    with pytest.raises(ValueError, match="CuPy and a CUDA device"):
+        ViewPipeline(drift.rig, PipelineConfig(backend="gpu"), warm_up=False)
+    with pytest.raises(ValueError, match="'auto', 'cpu' or 'gpu'"):
+        ViewPipeline(drift.rig, PipelineConfig(backend="tpu"), warm_up=False)
+
+
+def test_gpu_backend_routes_completion_and_views_through_the_gpu_path(drift, pipe, monkeypatch):
+    """With the device check forced true, the pipeline calls depth.gpu.complete and views.gpu.render; those run
+    with NumPy here (their own module finds no CUDA), so the serial CPU pipeline is the oracle: depths to float32
+    rounding (numba's fastmath reorders a few float32 operations), views within 2 grey levels nearly everywhere."""
+    import teleview.views.pipeline as vp
+
+    calls = {"complete": 0, "render": 0}
+    real_complete, real_render = vp.gpu_complete, vp.gpu_render
+
+    def counted(name, fn):
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            return fn(*args, **kwargs)
+
+        return wrapper
+
+    monkeypatch.setattr(vp, "gpu_available", lambda: True)
+    monkeypatch.setattr(vp, "gpu_complete", counted("complete", real_complete))
+    monkeypatch.setattr(vp, "gpu_render", counted("render", real_render))
+    on_gpu = ViewPipeline(drift.rig, PipelineConfig(backend="gpu", threads=2), warm_up=False)
+    assert on_gpu.backend == "gpu"
+    pipe.reset()
+    a = pipe.process(_frames(drift, 0), drift.lidar_scan(0))
+    b = on_gpu.process(_frames(drift, 0), drift.lidar_scan(0))
+    assert b.flags == [] and calls == {"complete": 2, "render": 2}
+    for name in a.depths:
+        np.testing.assert_allclose(b.depths[name], a.depths[name], rtol=1e-3)
+    for name in a.novel:
+        diff = np.abs(a.novel[name].astype(int) - b.novel[name].astype(int))
+        # measured: 'between' identical; 'behind' (76 % holes, filled at half resolution) 8 % of pixels off by
+        # 1-2 levels, 0.007 % by more: OpenCV's fixed-point INTER_LINEAR upsampling against the array code's
+        assert np.mean(diff > 2) < 0.001
+    np.testing.assert_array_equal(a.augmented, b.augmented)

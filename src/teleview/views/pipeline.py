@@ -39,11 +39,14 @@ from teleview.depth import (
     seed_ground,
     window_for,
 )
+from teleview.depth.gpu import available as gpu_available
+from teleview.depth.gpu import complete as gpu_complete
 from teleview.geometry import CameraModel, invert, look_at, transform_points
 from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
 
 from ._grids import normalised_grid, resize_to
+from .gpu import render as gpu_render
 from .novel import RenderConfig, compose, render, splat_camera
 from .occluder import OccluderConfig, lidar_points_in_rig, occluder_mask, points_in_occluders, remove_occluder
 
@@ -70,6 +73,9 @@ class PipelineConfig:
     ``threads``: the cameras' completions, camera A's occluder refill with the other cameras' splats, and the
     novel views each run in this many threads (1 = the stages one after another, each completion splitting its
     large levels over ``completion_config.threads``). The output does not depend on it.
+    ``backend``: ``"cpu"`` (numba/OpenCV), ``"gpu"`` (completion and novel views through CuPy,
+    :mod:`teleview.depth.gpu` and :mod:`teleview.views.gpu`; refused when CuPy or a CUDA device is missing) or
+    ``"auto"`` (the GPU when one is present, else the CPU).
     """
 
     augmented_camera: str | None = None
@@ -85,6 +91,7 @@ class PipelineConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     max_scan_age_ms: float = 250.0
     threads: int = 1
+    backend: str = "auto"
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,6 +156,21 @@ def tune_allocator() -> bool:
     return libc.mallopt(m_trim_threshold, 1024 * 1024 * 1024) == 1 and ok
 
 
+def _resolve_backend(backend: str) -> str:
+    """ "cpu" or "gpu" for a PipelineConfig.backend value."""
+    if backend not in ("auto", "cpu", "gpu"):
+        raise ValueError(f"PipelineConfig.backend must be 'auto', 'cpu' or 'gpu', got {backend!r}")
+    if backend == "cpu":
+        return "cpu"
+    present = gpu_available()
+    if backend == "gpu" and not present:
+        raise ValueError(
+            "PipelineConfig.backend='gpu' needs CuPy and a CUDA device (pip install -e '.[gpu]'); "
+            "none was found: use backend='auto' or 'cpu'"
+        )
+    return "gpu" if present else "cpu"
+
+
 def _capture(fn, *args):
     """(True, fn(*args)) or (False, the exception it raised)."""
     try:
@@ -170,6 +192,7 @@ class ViewPipeline:
         if not rig.lidars:
             raise ValueError(f"ViewPipeline: rig {rig.name!r} has no lidar")
         self.rig, self.config = rig, config
+        self.backend = _resolve_backend(config.backend)
         names = list(rig.cameras)
         self.camera_a = config.augmented_camera or names[0]
         self.camera_b = config.helper_camera or (names[1] if len(names) > 1 else None)
@@ -307,7 +330,7 @@ class ViewPipeline:
         ccfg = cfg.completion_config
         if threaded and ccfg.threads != 1:
             ccfg = replace(ccfg, threads=1)
-        dense = complete(
+        dense = (gpu_complete if self.backend == "gpu" else complete)(
             sparse,
             small,
             method=cfg.completion,
@@ -623,7 +646,7 @@ class ViewPipeline:
         stage_ms["complete"] += _ms(t0)
 
         # 5-6. occluder removal in camera A, novel views
-        if cfg.threads > 1 and en["novel"] and depths:
+        if cfg.threads > 1 and en["novel"] and depths and self.backend == "cpu":
             augmented, mask_a, novel = self._views_parallel(
                 images, depths, smalls, work, flags, counts, stage_ms
             )
@@ -636,8 +659,9 @@ class ViewPipeline:
             if en["novel"] and depths:
                 srcs = self._novel_sources(images, smalls, augmented, mask_a)
                 skip = {n: m for n, m in masks_small.items() if n != self.camera_a}
+                render_fn = gpu_render if self.backend == "gpu" else render
                 jobs = {
-                    vname: (render, (rig, srcs, depths, vcam, cfg.render, skip))
+                    vname: (render_fn, (rig, srcs, depths, vcam, cfg.render, skip))
                     for vname, vcam in self.novel_cameras.items()
                 }
                 for vname, rr in self._stage_many("novel", flags, jobs).items():
