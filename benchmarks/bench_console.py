@@ -36,7 +36,19 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=720)
     ap.add_argument("--soak", action="store_true", help="write console_soak.json (RSS and latency trend)")
     ap.add_argument("--cameras-only", action="store_true", help="no view pipeline: camera streams alone")
+    ap.add_argument(
+        "--browser",
+        choices=("chromium", "firefox"),
+        default="chromium",
+        help="Debian's Chromium through Playwright, or Firefox ESR over WebDriver BiDi (tests/firefox_harness.py)",
+    )
     args = ap.parse_args()
+    if args.browser == "firefox":
+        from firefox_harness import firefox_page
+
+        open_page = firefox_page
+    else:
+        open_page = browser_page
 
     cfg = SimConfig(seed=0)
     if (args.width, args.height) != (1280, 720):
@@ -50,7 +62,7 @@ def main() -> None:
         producer.streams, producer.augmentations = {}, {}
     proc = psutil.Process()
     samples = []
-    with RunningConsole(src, producer=producer) as c, browser_page() as page:
+    with RunningConsole(src, producer=producer) as c, open_page() as page:
         page.goto(c.url)
         page.wait_for_selector(".tile canvas", timeout=60_000)
         time.sleep(10)  # warm-up: JIT caches, encoders, decoder start
@@ -75,7 +87,8 @@ def main() -> None:
                 f"fps={cam.get('fps', 0):.1f}",
                 flush=True,
             )
-        page.screenshot(path=str(Path(__file__).resolve().parent / "results" / "console_bench.png"))
+        shot = "console_bench.png" if args.browser == "chromium" else f"console_bench_{args.browser}.png"
+        page.screenshot(path=str(Path(__file__).resolve().parent / "results" / shot))
     lat = [
         s["page"]["cam_a"]["latency_ms"]
         for s in samples
@@ -87,6 +100,7 @@ def main() -> None:
         "benchmark": "console",
         "resolution": [args.width, args.height],
         "cameras_only": args.cameras_only,
+        "browser": args.browser,
         "duration_s": args.duration,
         "cam_a_latency_ms_median": statistics.median(lat) if lat else None,
         "cam_a_latency_ms_first_half_median": statistics.median(lat[:half]) if lat else None,
@@ -100,6 +114,8 @@ def main() -> None:
         **environment(("numpy", "numba", "aiohttp", "playwright")),
     }
     name = "console_soak" if args.soak else "console_latency" + ("_cameras_only" if args.cameras_only else "")
+    if args.browser != "chromium":
+        name += f"_{args.browser}"
     path = write(name, result)
     print(
         f"median capture->presented latency {result['cam_a_latency_ms_median']} ms (goal <= {GOAL_MS}); "
