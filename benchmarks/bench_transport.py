@@ -31,7 +31,14 @@ from pathlib import Path
 
 from rich.progress import Progress
 
-from teleview.transport.bench import BenchConfig, machine_info, plot_cumulative, run_baseline, run_bench
+from teleview.transport.bench import (
+    BenchConfig,
+    encoder_frame_costs,
+    machine_info,
+    plot_cumulative,
+    run_baseline,
+    run_bench,
+)
 from teleview.transport.pipelines import Codec
 
 OUT = Path(__file__).resolve().parent / "results"
@@ -80,7 +87,7 @@ def main() -> None:
     before = {name: [] for name in runs}
     t0 = time.time()
     with Progress() as prog:
-        task = prog.add_task("transport bench", total=len(runs) * args.repeats * len(variants) + 3)
+        task = prog.add_task("transport bench", total=len(runs) * args.repeats * len(variants) + 4)
         # interleaved (configurations, and before/after within each), so a burst of load on the shared machine
         # hits all alike
         for rep in range(args.repeats):
@@ -101,11 +108,14 @@ def main() -> None:
             else {
                 "720p": run_baseline(1280, 720, 25, args.seconds),
                 "480p": run_baseline(640, 480, 25, args.seconds),
-                # the encoder as before: x264enc's default 600 ms rate-control buffer (keyframes up to 300 KB)
-                "720p_vbv600": run_baseline(1280, 720, 25, args.seconds, Codec(vbv_buf_ms=600)),
+                # a smaller rate-control buffer: keyframes capped near 30 KB, P-frames larger
+                "720p_vbv80": run_baseline(1280, 720, 25, args.seconds, Codec(vbv_buf_ms=80)),
             }
         )
         prog.advance(task, 3)
+        prog.update(task, description="encoder frame costs")
+        encoder_vbv = None if args.quick else encoder_frame_costs()
+        prog.advance(task)
     tmp.cleanup()
 
     import numpy as np
@@ -191,6 +201,8 @@ def main() -> None:
         "wall_s": round(time.time() - t0, 1),
         "summary": summary,
         "baseline_all_c_pipeline": baseline,
+        # x264enc alone per rate-control buffer: keyframe / P-frame encode time and size (pattern, pattern + noise)
+        "encoder_vbv": encoder_vbv,
         "ratios_and_deltas": ratios,
         "goals": goals,
         "runs": results,

@@ -129,6 +129,7 @@ def test_transport_topology_codec_not_installed():
         ('kind = "cloud"', 'kind = "relay"', ["kind must be one of"]),
         ('host = "op"', 'host = "operator"', ["unknown host 'operator'"]),
         ("bitrate_kbps = 2000", "bitrate_kbps = -5", ["bitrate_kbps"]),
+        ("bitrate_kbps = 2000\n", "bitrate_kbps = 2000\nvbv_buf_ms = 0\n", ["vbv_buf_ms must be an integer"]),
         ('cameras = ["c0", "c1"]', 'cameras = ["c0", "c1"]\ncolour = "red"', ["unknown field 'colour'"]),
         ("port = 6000", "port = 80", ["port must be an integer in [1024, 65535]"]),
         ('camera = "c1"', 'camera = "c9"', ["has no camera 'c9'"]),
@@ -143,6 +144,24 @@ def test_transport_topology_field_errors(old, new, words):
     msg = fails(bad, *words)
     first = new.splitlines()[-1] if "\n" in new else new
     assert msg.startswith(f"t.toml:{line_of(bad, first)}:"), msg
+
+
+def test_transport_topology_codec_fields_reach_the_encoder():
+    """Every Codec field a topology may set is used (none silently does nothing), the decoder override too."""
+    t = parse_topology(
+        GOOD.replace("bitrate_kbps = 2000\n", "bitrate_kbps = 2000\nvbv_buf_ms = 250\n"), "t.toml"
+    )
+    assert t.nodes["cam"].codec.vbv_buf_ms == 250
+    from teleview.transport.pipelines import encoder_desc
+
+    assert "vbv-buf-capacity=250" in encoder_desc(t.nodes["cam"].codec)
+    t2 = parse_topology(
+        GOOD.replace('codec = "h264"', 'codec = "h264"\ndecoder = "avdec_h264"').replace(
+            "bitrate_kbps = 2000\n", "bitrate_kbps = 2000\nvbv_buf_ms = 250\n"
+        ),
+        "t.toml",
+    )
+    assert t2.nodes["cam"].codec.vbv_buf_ms == 250 and t2.nodes["cam"].codec.bitrate_kbps == 2000
 
 
 def test_transport_topology_cloud_must_receive_what_it_sends():

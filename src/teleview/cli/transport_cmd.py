@@ -39,13 +39,20 @@ def _print_stats(st: dict) -> None:
             med = s["latency_ms_median"]
             p99 = s["latency_ms_p99"]
             lat = f"{med:.1f}/{p99:.1f} ms" if med is not None else "-"
+            kf = s.get("keyframe_requests") or {}
             parts.append(
                 f"{cam}: {s['frames']} frames, latency median/p99 {lat}, lost packets {s['lost_packets']}, "
                 f"missing frames {s['frames_missing']}"
+                + (f", keyframe requests {kf['sent']}" if kf.get("sent") else "")
             )
         typer.echo(f"[{st['node']}] " + "; ".join(parts), err=True)
     elif st["kind"] == "camera":
-        typer.echo(f"[{st['node']}] sent {stats['sent']} dropped {stats['dropped']}", err=True)
+        kf = {c: v["honoured"] for c, v in stats.get("keyframe_requests", {}).items() if v.get("honoured")}
+        typer.echo(
+            f"[{st['node']}] sent {stats['sent']} dropped {stats['dropped']}"
+            + (f" keyframes on request {kf}" if kf else ""),
+            err=True,
+        )
     else:
         typer.echo(
             f"[{st['node']}] " + ", ".join(f"{c}: lost {s['lost_packets']}" for c, s in stats.items()),

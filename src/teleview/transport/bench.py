@@ -45,6 +45,8 @@ class BenchConfig:
     transcode: bool = False
     warmup_s: float = 2.0
     bitrate_kbps: int = 4000
+    #: x264enc rate-control buffer of every encoder (None: the Codec default)
+    vbv_buf_ms: int | None = None
 
 
 class StallProbe:
@@ -106,7 +108,8 @@ def bench_topology(cfg: BenchConfig, ports: list[int]) -> str:
     """The TOML topology the benchmark runs."""
     lines = [
         '[hosts.local]\naddress = "127.0.0.1"\n',
-        f'[codecs.bench]\nencoder = "x264enc"\nbitrate_kbps = {cfg.bitrate_kbps}\nkeyint_frames = 25\n',
+        f'[codecs.bench]\nencoder = "x264enc"\nbitrate_kbps = {cfg.bitrate_kbps}\nkeyint_frames = 25\n'
+        + (f"vbv_buf_ms = {cfg.vbv_buf_ms}\n" if cfg.vbv_buf_ms is not None else ""),
     ]
     for i in range(cfg.cameras):
         lines.append(
@@ -387,3 +390,74 @@ def plot_cumulative(results: dict | list[dict], path: str | Path, budget_ms: flo
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def encoder_frame_costs(
+    width: int = 1280,
+    height: int = 720,
+    vbv_ms: tuple[int, ...] = (80, 600),
+    frames: int = 100,
+    repeats: int = 3,
+    codec: Codec = Codec(),
+) -> dict:
+    """x264enc alone, one frame at a time (push, wait for its output): encode time and size of keyframes and
+    P-frames per rate-control buffer ``vbv_ms``, on the benchmark's own pattern and on it with sensor-like noise
+    (Gaussian, sigma 4 levels), settings alternated ``repeats`` times. Medians over repeats of per-run medians."""
+    from dataclasses import replace
+
+    import cv2
+
+    from .gst import init
+    from .pattern import PatternSource
+
+    Gst = init()
+    src = PatternSource(["c"], width, height, 1000.0)
+    rng = np.random.default_rng(0)
+    contents: dict[str, list[bytes]] = {"pattern": [], "pattern_noise4": []}
+    for _ in range(frames):
+        img = src.read().image
+        noisy = np.clip(img + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+        for name, im in (("pattern", img), ("pattern_noise4", noisy)):
+            contents[name].append(cv2.cvtColor(im, cv2.COLOR_RGB2YUV_I420).tobytes())
+
+    def one(data: list[bytes], vbv: int):
+        enc = encoder_desc(replace(codec, vbv_buf_ms=vbv)).split("! ", 2)[2]  # from x264enc on (I420 in)
+        desc = (
+            f"appsrc name=a is-live=true format=time caps=video/x-raw,format=I420,width={width},height={height},"
+            f"framerate=25/1,colorimetry=bt601 ! {enc} ! appsink name=s sync=false"
+        )
+        p = Gst.parse_launch(desc)
+        a, s = p.get_by_name("a"), p.get_by_name("s")
+        p.set_state(Gst.State.PLAYING)
+        rows = []
+        for i, fr in enumerate(data):
+            b = Gst.Buffer.new_wrapped(fr)
+            b.pts, b.duration = i * 40_000_000, 40_000_000
+            t = time.perf_counter()
+            a.emit("push-buffer", b)
+            out = s.emit("pull-sample").get_buffer()
+            rows.append(
+                (
+                    (time.perf_counter() - t) * 1e3,
+                    out.get_size(),
+                    not out.has_flags(Gst.BufferFlags.DELTA_UNIT),
+                )
+            )
+        p.set_state(Gst.State.NULL)
+        ms, size, key = (np.array(c) for c in zip(*rows[5:], strict=True))
+        return [np.median(ms[key]), np.median(ms[~key]), np.median(size[key]), np.median(size[~key])]
+
+    runs: dict[tuple[str, int], list] = {(c, v): [] for c in contents for v in vbv_ms}
+    for _ in range(repeats):
+        for c, v in runs:
+            runs[(c, v)].append(one(contents[c], v))
+    out = {}
+    for (c, v), rs in runs.items():
+        m = np.median(np.array(rs), axis=0)
+        out[f"{c}_vbv{v}"] = {
+            "keyframe_encode_ms": float(m[0]),
+            "pframe_encode_ms": float(m[1]),
+            "keyframe_bytes": int(m[2]),
+            "pframe_bytes": int(m[3]),
+        }
+    return {"width": width, "height": height, "bitrate_kbps": codec.bitrate_kbps, "results": out}

@@ -54,10 +54,11 @@ class Codec:
     decoder: str = "avdec_h264"
     #: x264 speed preset (x264enc only)
     preset: str = "ultrafast"
-    #: x264enc rate-control buffer (VBV) in ms of the bitrate (x264enc only): it caps how much larger than the
-    #: average a frame may be, so a keyframe at 4 Mbit/s is at most 40 KB (80 ms) instead of 300 KB (x264enc's
-    #: default 600 ms); a keyframe that is 4 x a P-frame took 4 x the packets and delayed its frame ~16 ms
-    vbv_buf_ms: int = 80
+    #: x264enc rate-control buffer (VBV) in ms of the bitrate (x264enc only): how much larger than the average a
+    #: frame may be. 600 (x264enc's default) lets a 720p keyframe at 4 Mbit/s reach ~180 KB; 80 caps it near
+    #: 30 KB (and its encode time) but makes x264 spend the bits on P-frames instead (5 x larger on simple content,
+    #: ~1.5 ms more to encode each): measured in benchmarks/results/transport.json ("encoder_vbv")
+    vbv_buf_ms: int = 600
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,8 @@ address = "127.0.0.1"
 [codecs.h264]                     # named encoder settings (pipelines.Codec fields)
 encoder = "x264enc"               # x264enc | nvh264enc | vaapih264enc | v4l2h264enc | auto
 bitrate_kbps = 4000
-keyint_frames = 25
+keyint_frames = 25                # bounded keyframe interval (receivers also ask for one on loss: RTCP PLI)
+# vbv_buf_ms = 600                # x264enc rate-control buffer, ms: smaller caps keyframe size (bigger P-frames)
 
 [nodes.cam_a]                     # kind: camera | cloud | display
 kind = "camera"
@@ -50,7 +51,7 @@ import ipaddress
 import os
 import re
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from .pipelines import DECODERS, ENCODERS, Codec, Link
@@ -297,7 +298,7 @@ def parse_topology(text: str, path: str = "<string>", *, check_installed: bool =
                     f"node {nname!r}: decoder must be one of {list(DECODERS)}, got {dec!r}",
                 )
             _installed(c, key + ("decoder",), dec, f"node {nname!r}", check_installed)
-            codec = Codec(codec.encoder, codec.bitrate_kbps, codec.keyint_frames, dec, codec.preset)
+            codec = replace(codec, decoder=dec)
         cams: tuple[str, ...] = ()
         source = nd.get("source")
         if kind == "camera":
@@ -443,7 +444,7 @@ def _codec(c: _Ctx, key: tuple, cd: dict, what: str, check: bool) -> Codec:
     if dec not in DECODERS:
         c.fail(key + ("decoder",), f"{what}: decoder must be one of {list(DECODERS)}, got {dec!r}")
     _installed(c, key + ("decoder",), dec, what, check)
-    for f, lo, hi in (("bitrate_kbps", 50, 200_000), ("keyint_frames", 1, 600)):
+    for f, lo, hi in (("bitrate_kbps", 50, 200_000), ("keyint_frames", 1, 600), ("vbv_buf_ms", 1, 10_000)):
         v = cd.get(f, getattr(Codec, f))
         if not isinstance(v, int) or isinstance(v, bool) or not (lo <= v <= hi):
             c.fail(key + (f,), f"{what}: {f} must be an integer in [{lo}, {hi}], got {v!r}")
@@ -453,6 +454,7 @@ def _codec(c: _Ctx, key: tuple, cd: dict, what: str, check: bool) -> Codec:
         cd.get("keyint_frames", Codec.keyint_frames),
         dec,
         str(cd.get("preset", Codec.preset)),
+        cd.get("vbv_buf_ms", Codec.vbv_buf_ms),
     )
 
 
