@@ -36,7 +36,7 @@ const state = {
   viewpoint: "overhead", augmentation: "A1", mode: "sbs", yaw: 0, pitch: 0,
   seq: 0, command: [0, 0], pendingInput: null, xrSupported: false, xr: false,
   study: null, presented: 0, presentTimes: [], videoLatency: [], controlLatency: [], controlLatencyNextFrame: [], lastDrawn: null, frameMs: [], renderMs: [], lastRaf: null,
-  rejected: 0, errors: 0, arrival: [], decoded: [], controlSplit: [], video: null, stereoIndex: 0, skipped: 0,
+  rejected: 0, errors: 0, unsupported: null, arrival: [], decoded: [], controlSplit: [], video: null, stereoIndex: 0, skipped: 0,
   dirty: true, rendered: 0, displayFrames: 0, trace: new Map(), // capture_us -> where each stereo frame was when (server-clock ms): see traceOf()
 };
 const nowServerMs = () => performance.timeOrigin + performance.now() + state.clockOffsetMs;
@@ -45,14 +45,26 @@ const nowServerMs = () => performance.timeOrigin + performance.now() + state.clo
 const canvas = $("view");
 // no preserveDrawingBuffer: an undrawn display frame keeps showing the last drawing without a copy per frame; no
 // depth or stencil buffer (nothing is depth tested: the spheres, the AR and the map are drawn in order)
-const renderer = new THREE.WebGLRenderer({ canvas, antialias: false, depth: false, stencil: false });
-// Colour: the decoded video is already display sRGB, so its bytes pass through unconverted (textures NoColorSpace,
-// output "linear"): no sRGB decode and re-encode per pixel, which software WebGL pays dearly for
-renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
+// A browser without WebGL (headless Firefox on Linux has no GL driver; a blocklisted GPU) gets no renderer: the page
+// says why, shows the stereo video flat (each eye's camera image side by side, the A1 target marked) and still
+// drives, instead of stopping at a module-level exception with a blank page.
+let renderer = null, glError = null;
+canvas.addEventListener("webglcontextcreationerror", (e) => { glError = glError || e.statusMessage; }, { once: true });
+try {
+  renderer = new THREE.WebGLRenderer({ canvas, antialias: false, depth: false, stencil: false });
+} catch (e) {
+  glError = (glError || String(e && e.message ? e.message : e)).replace(/\s+/g, " ").trim();
+}
+const flat = renderer ? null : canvas.getContext("2d");
 // ?scale=0.5 renders the preview at half resolution (software WebGL on a small CPU); 1 by default
 const RENDER_SCALE = Math.max(0.25, Math.min(2, Number(params.get("scale")) || 1));
-renderer.setPixelRatio(RENDER_SCALE);
-renderer.autoClear = false;
+if (renderer) {
+  // Colour: the decoded video is already display sRGB, so its bytes pass through unconverted (textures NoColorSpace,
+  // output "linear"): no sRGB decode and re-encode per pixel, which software WebGL pays dearly for
+  renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
+  renderer.setPixelRatio(RENDER_SCALE);
+  renderer.autoClear = false;
+}
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x000000);
 const LAYER = { left: 1, right: 2 };
@@ -236,7 +248,32 @@ function resize() {
   return [w, h];
 }
 
+// Without WebGL: the side-by-side stereo frame as it arrives (no spheres, head motion or A2/A3), the A1 target
+// marked at its pixel in each eye's image (the frame state's anchors)
+function renderFlat() {
+  const w = canvas.clientWidth, h = canvas.clientHeight, bw = Math.floor(w * RENDER_SCALE), bh = Math.floor(h * RENDER_SCALE);
+  if (canvas.width !== bw || canvas.height !== bh) { canvas.width = bw; canvas.height = bh; }
+  flat.fillStyle = "#000"; flat.fillRect(0, 0, bw, bh);
+  const src = state.video && state.video.canvas;
+  if (!src) return;
+  const k = Math.min(bw / src.width, bh / src.height), dw = src.width * k, dh = src.height * k;
+  const x0 = (bw - dw) / 2, y0 = (bh - dh) / 2;
+  flat.drawImage(src, x0, y0, dw, dh);
+  const fs = state.shown;
+  if (!fs || !fs.anchors || state.augmentation !== "A1") return;
+  flat.strokeStyle = "#ff00ff"; flat.lineWidth = Math.max(2, 3 * k);
+  ["left", "right"].forEach((eye, i) => {
+    const a = fs.anchors[eye];
+    if (!a) return;
+    const [u, vv] = a.pixel; // pixel (0, 0) = centre of the top-left pixel of that eye's image
+    flat.beginPath();
+    flat.arc(x0 + (i * src.width / 2 + u + 0.5) * k, y0 + (vv + 0.5) * k, 8 * k, 0, 2 * Math.PI);
+    flat.stroke();
+  });
+}
+
 function renderPreview() {
+  if (!renderer) { renderFlat(); return; }
   const v = views[state.shown ? state.shown.viewpoint : state.viewpoint];
   if (!v) return;
   const [w, h] = resize();
@@ -272,6 +309,13 @@ function renderPreview() {
 
 // -- XR -----------------------------------------------------------------------------------------------------------
 async function checkXR() {
+  if (!renderer) {
+    const firefox = /Firefox\//.test(navigator.userAgent);
+    $("xr-status").textContent = `WebGL unavailable (${glError || "no context"}): showing the stereo video flat, without the spheres, head motion or A2/A3` +
+      (firefox ? "; headless Firefox on Linux has no GL driver, a desktop Firefox with a GPU (or Mesa) draws the full preview" : "");
+    console.warn($("xr-status").textContent);
+    return;
+  }
   try { state.xrSupported = !!(navigator.xr && await navigator.xr.isSessionSupported("immersive-vr")); } catch { state.xrSupported = false; }
   if (state.xrSupported) { $("enter-vr").hidden = false; $("xr-status").textContent = "XR headset available"; }
   else $("xr-status").textContent = "No XR device found: showing the desktop preview (side by side or anaglyph; drag to look)";
@@ -321,7 +365,9 @@ function makeDecoder() {
       if (fs) { state.shown = fs; applyFrameState(fs); }
       state.toMeasure = { ts: frame.timestamp, fs };
     },
-    error: (err) => { state.errors++; v.haveKey = false; console.warn("decoder", err); v.decoder = makeDecoder(); },
+    // a failed decoder is closed and a new one made at the next key frame (onChunk), never in a loop; a browser
+    // that cannot decode the codec at all is caught by checkCodec() and told on screen
+    error: (err) => { state.errors++; v.haveKey = false; v.decoder = null; console.warn("decoder", err); },
   });
   dec.configure({ codec: state.codec, optimizeForLatency: true });
   return dec;
@@ -338,6 +384,10 @@ function onChunk(buf) {
   tr.sent = Number(dv.getBigInt64(16, true) / 1000n) / 1000;
   push(state.arrival, tr.arrived - captureUs / 1000);
   if (!key && !v.haveKey) return;
+  if (!v.decoder) {
+    if (state.unsupported) return;
+    v.decoder = makeDecoder();
+  }
   if (key) v.haveKey = true;
   if (v.decoder.state !== "configured") return;
   if (v.decoder.decodeQueueSize > 8 && !key) { v.haveKey = false; state.skipped++; return; } // far behind: resume at a key frame
@@ -495,8 +545,8 @@ function connect() {
   const ws = new WebSocket(wsUrl);
   ws.binaryType = "arraybuffer";
   state.ws = ws;
-  ws.onopen = () => { $("status").textContent = "live"; $("status").className = "status live"; ping(); };
-  ws.onclose = () => { $("status").textContent = "disconnected: retrying"; $("status").className = "status down"; setTimeout(connect, 1000); };
+  ws.onopen = () => { if (!state.unsupported) { $("status").textContent = "live"; $("status").className = "status live"; } ping(); };
+  ws.onclose = () => { if (!state.unsupported) $("status").textContent = "disconnected: retrying"; $("status").className = "status down"; setTimeout(connect, 1000); };
   ws.onmessage = (ev) => {
     if (typeof ev.data !== "string") { onChunk(ev.data); return; }
     const msg = JSON.parse(ev.data);
@@ -512,12 +562,31 @@ function connect() {
   };
 }
 
+// WebCodecs without this codec (Firefox on Linux decodes H.264 only through the system's FFmpeg, libavcodec): say so
+// on screen instead of a blank view, and stop making decoders
+async function checkCodec(codec) {
+  let ok = false;
+  try { ok = (await VideoDecoder.isConfigSupported({ codec, optimizeForLatency: true })).supported === true; } catch { ok = false; }
+  if (ok || codec !== state.codec) return;
+  const firefox = /Firefox\//.test(navigator.userAgent);
+  state.unsupported = `this browser cannot decode ${codec} (H.264) with WebCodecs` + (firefox
+    ? ": Firefox on Linux needs the system's FFmpeg (Debian: apt install libavcodec59) and media.ffmpeg.enabled in about:config"
+    : ": use current Chromium or Firefox");
+  const v = state.video;
+  if (v && v.decoder && v.decoder.state !== "closed") v.decoder.close();
+  if (v) v.decoder = null;
+  $("status").textContent = state.unsupported;
+  $("status").className = "status down";
+  console.warn(state.unsupported);
+}
+
 function onHello(msg) {
   state.hello = msg; state.codec = msg.codec; state.task = msg.task;
+  checkCodec(msg.codec);
   if (!Object.keys(views).length) {
     const vp0 = Object.values(msg.task.viewpoints)[0];
     state.video = { ...eyeTexture("stereo", 2 * vp0.width, vp0.height), haveKey: false };
-    state.video.decoder = makeDecoder();
+    state.video.decoder = state.unsupported ? null : makeDecoder();
     buildViews(msg.task);
   }
   state.video.haveKey = false;
@@ -578,7 +647,7 @@ window.immersive = {
   state, setViewpoint, setAugmentation, setMode,
   summary: () => ({
     presented: state.presented, rendered: state.rendered, display_frames: state.displayFrames, errors: state.errors, skipped: state.skipped, rejected: state.rejected, viewpoint: state.shown && state.shown.viewpoint,
-    augmentation: state.augmentation, mode: state.mode, xr_supported: state.xrSupported,
+    augmentation: state.augmentation, mode: state.mode, xr_supported: state.xrSupported, webgl: !!renderer, webgl_error: glError, unsupported: state.unsupported,
     anchors: state.shown && state.shown.anchors, video_latency_ms: median(state.videoLatency),
     control_latency_ms: [...state.controlLatency], frame_ms: median(state.frameMs), render_ms: median(state.renderMs),
     arrival_ms: median(state.arrival), decoded_ms: median(state.decoded), canvas: [canvas.width, canvas.height], vehicle: state.shown && state.shown.vehicle, study: state.study,
@@ -587,7 +656,9 @@ window.immersive = {
 
 checkXR();
 connect();
-renderer.setAnimationLoop(frame); // window rAF in the preview, the XR session's frame loop in a headset
+// window rAF in the preview, the XR session's frame loop in a headset
+if (renderer) renderer.setAnimationLoop(frame);
+else { const loop = () => { frame(); requestAnimationFrame(loop); }; requestAnimationFrame(loop); }
 setInterval(refreshReadouts, 1000);
 setInterval(ping, 2000);
 setInterval(sendDrive, 50); // the held command, 20 times a second: the server's dead-man stops the vehicle without it
