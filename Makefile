@@ -16,7 +16,7 @@ APT_PACKAGES := \
 	gstreamer1.0-plugins-ugly gstreamer1.0-libav gstreamer1.0-nice \
 	gir1.2-gstreamer-1.0 gir1.2-gst-plugins-base-1.0 gir1.2-gst-plugins-bad-1.0 \
 	libgirepository1.0-dev libcairo2-dev \
-	chromium firefox-esr iproute2 openssl
+	chromium firefox-esr xvfb iproute2 openssl
 
 .PHONY: all setup apt venv node test demo bench lint clean
 
