@@ -14,18 +14,27 @@ together with ``MOZ_DISABLE_NONLOCAL_CONNECTIONS=1`` (the browser may reach loop
 Oracles: the standard mapping (W3C Gamepad, "Standard Gamepad": axes[0] left stick x, right positive; axes[1]
 left stick y, down positive) and the page's documented driving (stick up = forward, stick left = steer left); the
 kinematic model's heading (0 = +x, counter-clockwise positive, z up) and top speed (VehicleParams.max_speed_m_s).
+
+WebGL: headless Firefox on Linux creates a WebGL context only when it has an X display for GLX (without one:
+"AllowWebgl2:false", or with webgl.force-enabled "tryNativeGL ... FEATURE_FAILURE_WEBGL_EXHAUSTED_DRIVERS"). The
+tests give it one, a virtual framebuffer (Debian's ``xvfb``, Mesa llvmpipe), and run one test without it: the page's
+no-WebGL fallback.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
+import math
 import re
+import shutil
+import subprocess
 import time
 
 import numpy as np
 import pytest
 from firefox_harness import FIREFOX, MISSING, firefox_page
-from test_immersive_browser import VIEWPORT, RunningImmersive
+from test_immersive_browser import VIEWPORT, RunningImmersive, _centroid, _magenta
 
 from teleview.console.immersive_app import THREE_MODULE
 
@@ -45,15 +54,48 @@ STANDARD_BUTTONS, STANDARD_AXES = 17, 4
 LEFT_X, LEFT_Y = 0, 1
 
 
-@pytest.fixture(scope="module")
-def firefox():
+@contextlib.contextmanager
+def _xvfb():
+    """A virtual X display (``Xvfb -displayfd``: it picks a free number), stopped at the end."""
+    exe = shutil.which("Xvfb")
+    if exe is None:
+        pytest.fail("Xvfb is not installed: run `make setup` (APT_PACKAGES installs Debian's xvfb)")
+    proc = subprocess.Popen(
+        [exe, "-displayfd", "1", "-screen", "0", "1600x900x24", "-nolisten", "tcp"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        number = proc.stdout.readline().decode().strip()
+        if not number.isdigit():
+            pytest.fail(f"Xvfb did not report a display (exit {proc.poll()})")
+        yield f":{number}"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def _firefox(display: str | None, prefs: dict):
+    """Headless Firefox with ``prefs``, automation mode, and an X display for WebGL (none: no WebGL)."""
     if FIREFOX is None:
         pytest.fail(MISSING)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MOZ_DISABLE_NONLOCAL_CONNECTIONS", "1")  # inherited by firefox: loopback only
-        with firefox_page(VIEWPORT, GAMEPAD_PREFS) as page:
+        if display is None:
+            mp.delenv("DISPLAY", raising=False)
+        else:
+            mp.setenv("DISPLAY", display)
+        with firefox_page(VIEWPORT, prefs) as page:
             assert re.search(r"Firefox/\d+", page.evaluate("navigator.userAgent"))
             yield page
+
+
+@pytest.fixture(scope="module")
+def firefox():
+    """One Firefox with WebGL (on Xvfb) and the gamepad test service, for the tests that navigate it."""
+    with _xvfb() as display, _firefox(display, GAMEPAD_PREFS) as page:
+        yield page
 
 
 def _open(page, app):
@@ -74,44 +116,93 @@ def _flat_canvas(page) -> np.ndarray:
     return np.frombuffer(base64.b64decode(data), np.uint8).reshape(h, w, 3)
 
 
-def test_firefox_preview_renders_or_says_why(firefox, artifacts_dir):
-    """Headless Firefox on Linux has no GL driver (WebGL fails with FEATURE_FAILURE_WEBGL_EXHAUSTED_DRIVERS even
-    with webgl.force-enabled): the page must say so and show the stereo video flat, A1 at the target, not blank."""
+def _canvas_shot(page) -> np.ndarray:
+    """The #view canvas as shown, (H, W, 3) uint8 RGB: a viewport screenshot cropped to the canvas's CSS box."""
+    import cv2
+
+    png = page.screenshot()
+    img = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    x, y, w, h, dpr = page.evaluate(
+        "(() => { const r = document.getElementById('view').getBoundingClientRect();"
+        " return [r.left, r.top, r.width, r.height, devicePixelRatio]; })()"
+    )
+    assert dpr == 1, dpr
+    return img[round(y) : round(y) + math.floor(h), round(x) : round(x) + math.floor(w)]
+
+
+def test_firefox_webgl_preview_a1_in_each_eye_where_the_target_projects(firefox, artifacts_dir):
+    """The full 3D preview in Firefox (WebGL 2 on llvmpipe): the A1 ring in each eye of the side-by-side view where
+    the target's 3D point projects through a pinhole with the page's display field of view (three.js
+    PerspectiveCamera: f = (h / 2) / tan(vfov / 2)), the eyes differing by f B / Z; as test_immersive_browser.py."""
     page = firefox
-    with RunningImmersive(width=256, height=144, rate_hz=15) as app:
+    with RunningImmersive(width=320, height=180, rate_hz=15) as app:
+        _open(page, app)
+        page.wait_for("() => window.immersive.summary().anchors", timeout_s=10)
+        s = page.evaluate("window.immersive.summary()")
+        assert s["webgl"] is True, (s["webgl_error"], page.inner_text("#xr-status"))
+        assert s["errors"] == 0 and s["unsupported"] is None, (s, page.console_messages[-5:])
+        assert "No XR device" in page.inner_text("#xr-status")
+        page.screenshot(path=artifacts_dir / "immersive_firefox.png")
+        img = _canvas_shot(page)
+        assert img.std() > 20, "preview blank"
+        h, w = img.shape[:2]
+        hw = w // 2
+        task = app.server.task
+        vp = task.viewpoints["overhead"]
+        point = task.targets[task.run.active] + [0, 0, 0.3 + 0.12]
+        vfov = app.server._hello()["task"]["viewpoints"]["overhead"]["vfov_deg"]
+        f = (h / 2) / math.tan(math.radians(vfov) / 2)
+        mask = _magenta(img)
+        got = {}
+        for eye, cam, x0 in (("left", vp.left, 0), ("right", vp.right, hw)):
+            x, y, z = cam.camera_from_world[:3, :3] @ point + cam.camera_from_world[:3, 3]
+            expected = np.array([hw / 2 + f * x / z - 0.5, h / 2 + f * y / z - 0.5])
+            assert mask[:, x0 : x0 + hw].sum() > 30, f"A1 ring not drawn in the {eye} eye"
+            got[eye] = _centroid(mask[:, x0 : x0 + hw])
+            np.testing.assert_allclose(got[eye], expected, atol=1.5)
+        assert got["left"][0] - got["right"][0] == pytest.approx(f * vp.baseline_m / z, abs=1.0)
+
+
+def test_firefox_without_webgl_says_why_and_shows_the_stereo_flat(artifacts_dir):
+    """No X display: headless Firefox creates no WebGL context. The page used to stop at a module-level exception
+    (blank, no connection, no driving); it must say why, show the stereo video flat with A1 at the target, and drive."""
+    with RunningImmersive(width=256, height=144, rate_hz=15) as app, _firefox(None, {}) as page:
         _open(page, app)
         s = page.evaluate("window.immersive.summary()")
+        assert s["webgl"] is False and s["webgl_error"], s
         assert s["errors"] == 0 and s["unsupported"] is None, (s, page.console_messages[-5:])
-        page.screenshot(path=artifacts_dir / "immersive_firefox.png")
-        if s[
-            "webgl"
-        ]:  # a Firefox with GL: the full preview draws (not blank); the Chromium tests check the rest
-            png = page.screenshot()
-            assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
-            return
         status = page.inner_text("#xr-status")
         assert status.startswith("WebGL unavailable") and "Firefox" in status, status
-        assert s["webgl_error"], s
+        page.screenshot(path=artifacts_dir / "immersive_firefox_no_webgl.png")
         img = _flat_canvas(page)
         assert img.std() > 20, "flat preview blank"  # the arena's tiles and sky
-        # A1 marks, in each eye's half, where the target's 3D point projects through that eye's camera (the same
-        # oracle as test_immersive_browser.py), mapped by the letterbox that fits the 2W x H frame in the canvas
+        # A1 ringed, in each eye's half, where the target's 3D point projects through that eye's camera model,
+        # mapped by the letterbox that fits the 2W x H stereo frame in the canvas
         task = app.server.task
         vp = task.viewpoints["overhead"]
         point = task.targets[task.run.active] + [0, 0, 0.3 + 0.12]
         hc, wc = img.shape[:2]
         k = min(wc / (2 * 256), hc / 144)
         x0, y0 = (wc - 2 * 256 * k) / 2, (hc - 144 * k) / 2
-        magenta = (img[..., 0] > 200) & (img[..., 1] < 80) & (img[..., 2] > 200)
+        yy, xx = np.nonzero(_magenta(img))
         for i, cam in enumerate((vp.left, vp.right)):
             u, v = cam.project(point[None])[0][0]  # pixel (0, 0) = centre of the top-left pixel
-            cx, cy = x0 + (i * 256 + u + 0.5) * k, y0 + (v + 0.5) * k
-            r = 8 * k
-            yy, xx = np.nonzero(magenta)
+            cx, cy, r = x0 + (i * 256 + u + 0.5) * k, y0 + (v + 0.5) * k, 8 * k
             near = np.hypot(xx - cx, yy - cy)
             ring = near < r + 3
             assert ring.sum() > 20, f"no A1 ring in eye {i} at ({cx:.0f}, {cy:.0f})"
             assert np.median(near[ring]) == pytest.approx(r, abs=2.0)
+        # and it drives: a key press moves the vehicle forward
+        page.send(
+            "input.performActions",
+            {
+                "context": page.context,
+                "actions": [{"type": "key", "id": "kb", "actions": [{"type": "keyDown", "value": "w"}]}],
+            },
+        )
+        time.sleep(0.6)
+        page.send("input.releaseActions", {"context": page.context})
+        assert _wait_stopped(task) and task.state.x_m > 0.1, task.state
 
 
 def _gamepad(page, js: str, *args):
@@ -227,11 +318,9 @@ def test_firefox_gamepad_left_stick_drives_turns_and_release_stops(firefox):
 def test_firefox_without_h264_says_so_instead_of_remaking_decoders():
     """media.ffmpeg.enabled=false is Firefox without the system's libavcodec: no H.264 in WebCodecs. The page used to
     remake its decoder on every error; now it checks VideoDecoder.isConfigSupported at hello and says so."""
-    if FIREFOX is None:
-        pytest.fail(MISSING)
     with (
         RunningImmersive(width=192, height=108, rate_hz=15) as app,
-        firefox_page(VIEWPORT, {"media.ffmpeg.enabled": False}) as page,
+        _firefox(None, {"media.ffmpeg.enabled": False}) as page,
     ):
         page.goto(app.url)
         codec = app.server._hello()["codec"]
