@@ -55,6 +55,21 @@ def _export_src(rev: str, into: Path) -> tuple[str, Path]:
     return full, into / "src"
 
 
+def summarize_one(rs: list[dict]) -> dict:
+    """Per-repeat medians and p99s of capture -> decoded, frames lost and where, stalls, load."""
+    return {
+        "medians": [r["capture_to_decoded_ms"]["median"] for r in rs],
+        "p99s": [r["capture_to_decoded_ms"]["p99"] for r in rs],
+        "frames_sent": sum(r["frames_sent"] for r in rs),
+        "frames_lost": sum(r["frames_lost"] for r in rs),
+        "receiver_dropped": sum(
+            s.get("receiver_dropped", 0) for r in rs for s in r["display_stats"].values()
+        ),
+        "machine_stalls_over_20ms": [r["machine_stalls"].get("stalls_over_20ms") for r in rs],
+        "loadavg_1min_before": [r["machine"]["loadavg_1_5_15_before"][0] for r in rs],
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
@@ -67,6 +82,11 @@ def main() -> None:
     ap.add_argument("--before", metavar="REV", help="also run the nodes of this git revision, alternated")
     ap.add_argument(
         "--quick", action="store_true", help="a smoke run: 3 s, one repeat, no baseline (not for the JSON)"
+    )
+    ap.add_argument(
+        "--only",
+        help="comma-separated configurations to run (one_720p, four_480p, cloud_relay, cloud_transcode); "
+        "the goals need all four",
     )
     args = ap.parse_args()
     if args.quick:
@@ -83,6 +103,11 @@ def main() -> None:
         "cloud_relay": BenchConfig(1, 1280, 720, 25, args.seconds, cloud=True),
         "cloud_transcode": BenchConfig(1, 1280, 720, 25, args.seconds, cloud=True, transcode=True),
     }
+    if args.only:
+        unknown = set(args.only.split(",")) - set(runs)
+        if unknown:
+            ap.error(f"--only: unknown configuration(s) {sorted(unknown)}; known: {list(runs)}")
+        runs = {k: v for k, v in runs.items() if k in args.only.split(",")}
     results = {name: [] for name in runs}
     before = {name: [] for name in runs}
     t0 = time.time()
@@ -102,9 +127,10 @@ def main() -> None:
                     (results if tag == "after" else before)[name].append(res)
                     prog.advance(task)
         prog.update(task, description="baseline")
+        partial = args.quick or args.only
         baseline = (
             {}
-            if args.quick
+            if partial
             else {
                 "720p": run_baseline(1280, 720, 25, args.seconds),
                 "480p": run_baseline(640, 480, 25, args.seconds),
@@ -114,7 +140,7 @@ def main() -> None:
         )
         prog.advance(task, 3)
         prog.update(task, description="encoder frame costs")
-        encoder_vbv = None if args.quick else encoder_frame_costs()
+        encoder_vbv = None if partial else encoder_frame_costs()
         prog.advance(task)
     tmp.cleanup()
 
@@ -127,6 +153,32 @@ def main() -> None:
     def lost(name, res=None):
         return sum(r["frames_lost"] for r in (res or results)[name])
 
+    if partial and args.only:  # some configurations: their before/after only, no goals
+        doc = {
+            "benchmark": "transport (partial: --only)",
+            "machine": machine_info(),
+            "wall_s": round(time.time() - t0, 1),
+            "before_rev": before_rev,
+            "per_configuration": {
+                name: {
+                    "after": {k: v for k, v in summarize_one(results[name]).items()},
+                    "before": {k: v for k, v in summarize_one(before[name]).items()} if before_rev else None,
+                }
+                for name in runs
+            },
+            "runs": results,
+            "runs_before": before,
+        }
+        args.out.write_text(json.dumps(doc, indent=1))
+        for name, v in doc["per_configuration"].items():
+            print(
+                name,
+                json.dumps(
+                    {t: {k: v[t][k] for k in ("medians", "p99s", "frames_lost")} if v[t] else None for t in v}
+                ),
+            )
+        print(f"wrote {args.out}")
+        return
     four_sent = sum(r["frames_sent"] for r in results["four_480p"])
     four_recv = sum(r["frames_received"] for r in results["four_480p"])
     goals = {

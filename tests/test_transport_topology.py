@@ -130,6 +130,11 @@ def test_transport_topology_codec_not_installed():
         ('host = "op"', 'host = "operator"', ["unknown host 'operator'"]),
         ("bitrate_kbps = 2000", "bitrate_kbps = -5", ["bitrate_kbps"]),
         ("bitrate_kbps = 2000\n", "bitrate_kbps = 2000\nvbv_buf_ms = 0\n", ["vbv_buf_ms must be an integer"]),
+        (
+            'encoder = "x264enc"\n',
+            'encoder = "nvh264enc"\nvbv_buf_ms = 80\n',
+            ["vbv_buf_ms applies to x264enc only, not 'nvh264enc'"],
+        ),
         ('cameras = ["c0", "c1"]', 'cameras = ["c0", "c1"]\ncolour = "red"', ["unknown field 'colour'"]),
         ("port = 6000", "port = 80", ["port must be an integer in [1024, 65535]"]),
         ('camera = "c1"', 'camera = "c9"', ["has no camera 'c9'"]),

@@ -439,6 +439,9 @@ def _codec(c: _Ctx, key: tuple, cd: dict, what: str, check: bool) -> Codec:
         enc = pick_encoder(element_available)
     if enc not in ENCODERS:
         c.fail(key + ("encoder",), f"{what}: encoder must be 'auto' or one of {list(ENCODERS)}, got {enc!r}")
+    for f in ("preset", "vbv_buf_ms"):  # x264 settings: never silently ignored by a hardware encoder
+        if f in cd and cd.get("encoder", "x264enc") not in ("x264enc", "auto"):
+            c.fail(key + (f,), f"{what}: {f} applies to x264enc only, not {enc!r}")
     _installed(c, key + ("encoder",), enc, what, check)
     dec = cd.get("decoder", "avdec_h264")
     if dec not in DECODERS:
