@@ -80,7 +80,9 @@ def bench_stereo(folder: Path) -> dict:
 
     t_ours, t_ours_min, t_ours_max, (det, cal) = _median_time(ours)
     t_cv, t_cv_min, t_cv_max, cv_out = _median_time(opencv)
-    t_det, _, _, _ = _median_time(lambda: detect_images(images, board), repeats=1)
+    t_det, _, _, _ = _median_time(lambda: detect_images(images, board), repeats=3)
+    # the baseline: one detection thread (the earlier code), same images, same run
+    t_det_serial, _, _, _ = _median_time(lambda: detect_images(images, board, workers=1), repeats=3)
     rl = cal.camera_from_camera("right", "left")
     t_mm = (rl[:3, 3] * 1000).tolist()
     res = {
@@ -92,6 +94,7 @@ def bench_stereo(folder: Path) -> dict:
             "ours_min": t_ours_min,
             "ours_max": t_ours_max,
             "ours_detect_only": t_det,
+            "ours_detect_only_one_thread": t_det_serial,
             "opencv_classic_pipeline_median": t_cv,
             "opencv_min": t_cv_min,
             "ratio_ours_over_opencv": t_ours / t_cv,

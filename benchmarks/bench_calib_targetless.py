@@ -2,7 +2,8 @@
 
 The dolly's 15 views (3 cameras x 5 positions, 1280x800) are rendered looking at a textured scene and calibrated
 with pycolmap (SIFT, exhaustive matching, incremental mapping, one camera per view, scale from the known dolly
-travel); the same views of the board are calibrated target-based as 15 cameras and rig-constrained. All three are
+travel), once with COLMAP's default mapping schedule (the baseline) and once with the fast one followed by the
+rig-constrained bundle adjustment of the tracks (targetless.calibrate_targetless(grid=...)); the same views of the board are calibrated target-based as 15 cameras and rig-constrained. All three are
 scored against the identity constraints and the ground truth; box plots go to results/calib_methods_boxplots.png.
 
     python benchmarks/bench_calib_targetless.py   -> results/calib_targetless.json
@@ -55,33 +56,57 @@ def main() -> None:
                 truth,
             )
         )
+    import os
+
+    load_before = os.getloadavg()
+    grid = {f"cam{c}@pos{p}": (c, p) for c in range(cfg.n_cameras) for p in range(cfg.n_positions)}
+    known = ("cam0@pos0", f"cam0@pos{cfg.n_positions - 1}", (cfg.n_positions - 1) * cfg.dolly_step_m)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         paths = render_dolly(data, Path(tmp) / "images")
-        t1 = time.perf_counter()
-        res = calibrate_targetless(
-            paths, Path(tmp) / "colmap", ("cam0@pos0", "cam0@pos4", 4 * cfg.dolly_step_m)
+        timing["render_15_views"] = time.perf_counter() - t0
+        # baseline: COLMAP's default mapping schedule (the earlier run's settings), then the fast schedule with
+        # the rig constraint afterwards, on the same images in the same run
+        t0 = time.perf_counter()
+        base = calibrate_targetless(paths, Path(tmp) / "colmap_base", known, fast_mapping=False)
+        timing["targetless_sfm_15_views_baseline"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = calibrate_targetless(paths, Path(tmp) / "colmap_fast", known, fast_mapping=True, grid=grid)
+        timing["targetless_15_views_fast_with_rig"] = time.perf_counter() - t0
+    timing["targetless_sfm_15_views_fast"] = sum(res.timing_s[k] for k in ("features", "matching", "mapping"))
+    stages = {"baseline": base.timing_s, "fast": res.timing_s}
+    stages_cpu = {"baseline": base.cpu_s, "fast": res.cpu_s}
+    sfm = ("features", "matching", "mapping")
+    cpu_ratio = sum(base.cpu_s[k] for k in sfm) / sum(res.cpu_s[k] for k in sfm)
+    for label, cams in (
+        ("targetless (SfM), COLMAP default schedule", base.cameras),
+        ("targetless (SfM)", res.sfm_cameras),
+        ("targetless, rig-constrained", res.cameras),
+    ):
+        assessed.append(
+            assess_grid(
+                estimate_from_cameras(cams, 3, 5, label),
+                3,
+                5,
+                cfg.camera_spacing_m,
+                cfg.dolly_step_m,
+                truth,
+            )
         )
-        t2 = time.perf_counter()
-    timing["render_15_views"] = t1 - t0
-    timing["targetless_sfm_15_views"] = t2 - t1
-    assessed.append(
-        assess_grid(
-            estimate_from_cameras(res.cameras, 3, 5, "targetless (SfM)"),
-            3,
-            5,
-            cfg.camera_spacing_m,
-            cfg.dolly_step_m,
-            truth,
-        )
-    )
     box_plots(assessed, RESULTS / "calib_methods_boxplots.png")
     payload = {
         "environment": environment(("numpy", "scipy", "opencv-contrib-python-headless", "pycolmap")),
         "timing_s": timing,
+        "stage_timing_s": stages,
+        "stage_cpu_s": stages_cpu,
+        "speedup_sfm_cpu": cpu_ratio,
+        "load_average_after": list(os.getloadavg()),
+        "load_average_before": list(load_before),
         "goal_targetless_s": 60.0,
+        "speedup_sfm": timing["targetless_sfm_15_views_baseline"] / timing["targetless_sfm_15_views_fast"],
         "targetless_registered": len(res.cameras),
         "targetless_reprojection_px": res.mean_reprojection_error_px,
+        "rig_constrained_rms_px": res.rig_rms_px,
         "methods": [a.summary() for a in assessed],
     }
     print(timing)

@@ -176,3 +176,49 @@ def test_calib_assess_bad_grid_is_a_clear_error(tmp_path):
     assert "the grid is 3x5 but cells [(2, 4)] have no view" in res.output
     res = runner.invoke(app, ["calib", "assess", "--rig", str(rig)])
     assert res.exit_code == 1 and "--rig and --grid go together" in res.output
+
+
+def test_calib_targetless_bad_input_is_named_before_colmap_runs(tmp_path):
+    """Each fault is reported before any SfM work: a known-distance image that is not given, a non-positive
+    distance, a grid that does not place every image, too few images."""
+    import cv2
+
+    paths = []
+    for name in ("cam0@pos0", "cam0@pos1", "cam1@pos0", "cam1@pos1"):
+        p = tmp_path / f"{name}.png"
+        cv2.imwrite(str(p), np.zeros((8, 8), np.uint8))
+        paths.append(str(p))
+    base = [
+        "calib",
+        "targetless",
+        *paths,
+        "--work",
+        str(tmp_path / "colmap"),
+        "--out",
+        str(tmp_path / "r.toml"),
+    ]
+    res = runner.invoke(app, [*base, "--known-distance", "cam0@pos0", "cam9@pos1", "0.1"])
+    assert res.exit_code == 1 and "'cam9@pos1' is not one of the images" in res.output
+    res = runner.invoke(app, [*base, "--known-distance", "cam0@pos0", "cam0@pos1", "0"])
+    assert res.exit_code == 1 and "distance must be positive" in res.output
+    grid = tmp_path / "grid.toml"
+    grid.write_text('column_spacing_m = 0.15\nrow_spacing_m = 0.1\n[views]\n"cam0@pos0" = [0, 0]\n')
+    res = runner.invoke(
+        app, [*base, "--known-distance", "cam0@pos0", "cam0@pos1", "0.1", "--grid", str(grid)]
+    )
+    assert res.exit_code == 1 and "grid" in res.output
+    from teleview.calibration.targetless import calibrate_targetless
+
+    with pytest.raises(ValueError, match="does not place \\['cam1@pos1'\\]"):
+        calibrate_targetless(
+            [Path(p) for p in paths],
+            tmp_path / "c",
+            ("cam0@pos0", "cam0@pos1", 0.1),
+            grid={"cam0@pos0": (0, 0), "cam0@pos1": (0, 1), "cam1@pos0": (1, 0)},
+        )
+    with pytest.raises(ValueError, match="needs a known distance"):
+        calibrate_targetless(
+            [Path(p) for p in paths], tmp_path / "c", None, grid={Path(p).stem: (0, 0) for p in paths}
+        )
+    with pytest.raises(ValueError, match="at least 3 images"):
+        calibrate_targetless([Path(p) for p in paths[:2]], tmp_path / "c", None)

@@ -115,3 +115,27 @@ def test_images_without_a_board_are_listed_with_the_reason(tmp_path):
         detect_board(np.full((480, 640), 128, np.uint8), CHARUCO)
         == "no ArUco markers of the board's dictionary found"
     )
+
+
+@pytest.mark.data
+def test_parallel_detection_gives_the_serial_result_in_order(data_dir):
+    """Threads change nothing but the time: the same corners, in the order of the paths (oracle: one worker)."""
+    from teleview.calibration.detect import detect_images
+
+    folder = data_dir / "calib" / "opencv_stereo"
+    paths = (
+        sorted(folder.glob("left*.jpg"))[:4]
+        + [folder / "missing.jpg"]
+        + sorted(folder.glob("right*.jpg"))[:3]
+    )
+    board = Board("chessboard", 9, 6, 0.030)
+    one = detect_images(paths, board, workers=1)
+    many = detect_images(paths, board, workers=3)
+    assert (
+        [d.name for d in one.detections]
+        == [d.name for d in many.detections]
+        == [str(p) for p in paths if p.exists()]
+    )
+    for a, b in zip(one.detections, many.detections, strict=True):
+        np.testing.assert_array_equal(a.image_points, b.image_points)
+    assert many.skipped == [(str(folder / "missing.jpg"), "cannot read image")]

@@ -120,25 +120,34 @@ def _canonical_order(grey: np.ndarray, pts: np.ndarray, grid: tuple[int, int]) -
     return pts if pts[0].sum() <= pts[-1].sum() else pts[::-1].copy()
 
 
-def detect_images(paths, board: Board, progress: bool = False) -> DetectionSet:
-    """Read and detect each image file; unreadable images and images without a board are listed in ``skipped``."""
+def detect_images(paths, board: Board, progress: bool = False, workers: int | None = None) -> DetectionSet:
+    """Read and detect each image file; unreadable images and images without a board are listed in ``skipped``.
+
+    Images are detected on ``workers`` threads (default: one per CPU; OpenCV's detectors release the GIL);
+    the results keep the order of ``paths``."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
     import cv2
+
+    def one(p: Path):
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            return "cannot read image"
+        return detect_board(img, board, name=str(p))
 
     out = DetectionSet()
     paths = [Path(p) for p in paths]
-    iterator = paths
-    if progress:
-        from rich.progress import track
+    n = workers if workers is not None else (os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=max(1, n)) as pool:
+        results = pool.map(one, paths)
+        if progress:
+            from rich.progress import track
 
-        iterator = track(paths, description="detecting corners")
-    for p in iterator:
-        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            out.skipped.append((str(p), "cannot read image"))
-            continue
-        det = detect_board(img, board, name=str(p))
-        if isinstance(det, str):
-            out.skipped.append((str(p), det))
-        else:
-            out.detections.append(det)
+            results = track(results, total=len(paths), description="detecting corners")
+        for p, det in zip(paths, results, strict=True):
+            if isinstance(det, str):
+                out.skipped.append((str(p), det))
+            else:
+                out.detections.append(det)
     return out

@@ -1,5 +1,6 @@
 """Targetless calibration with pycolmap (SIFT features, exhaustive matching, incremental mapping) on ordinary
-scene images, scaled by one known distance; and a textured scene to render the dolly views from.
+scene images, scaled by one known distance, optionally held to a rig structure afterwards; and a textured scene
+to render the dolly views from.
 
 COLMAP's pixel convention puts (0, 0) at the top-left corner of the top-left pixel; ours (OpenCV's) at its centre,
 so principal points differ by 0.5 px: converted here. COLMAP's ``OPENCV`` camera model is our ``pinhole4``.
@@ -7,7 +8,7 @@ so principal points differ by 0.5 px: converted here. COLMAP's ``OPENCV`` camera
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -144,12 +145,40 @@ def render_dolly(
 @dataclass
 class TargetlessResult:
     """Cameras (``world_from_camera`` in the reconstruction's frame, metres after scaling) keyed by image stem,
-    the images that could not be registered, the scale applied and the reconstruction's reprojection error."""
+    the images that could not be registered, the scale applied, the reconstruction's reprojection error and the
+    wall time of each stage (s) with its CPU time over all threads (``cpu_s``: what load does not change). With a rig grid, ``cameras`` are the rig-constrained ones and ``sfm_cameras`` what
+    SfM gave before (else the same), with ``rig_rms_px`` the rig-constrained solve's RMS reprojection error."""
 
     cameras: dict[str, CameraModel]
     unregistered: list[str]
     scale: float
     mean_reprojection_error_px: float
+    timing_s: dict = field(default_factory=dict)
+    cpu_s: dict = field(default_factory=dict)
+    sfm_cameras: dict[str, CameraModel] = field(default_factory=dict)
+    rig_rms_px: float | None = None
+
+
+def _tracks_from_reconstruction(rec, stems: list[str], scale: float):
+    """Feature tracks of a pycolmap reconstruction for the views ``stems`` (in that order): (Tracks, points (N, 3)
+    in metres). COLMAP's pixel (0, 0) is the top-left pixel's corner: shifted into our convention."""
+    from .track_bundle import Tracks
+
+    index = {}
+    for image_id, img in rec.images.items():
+        stem = Path(img.name).stem
+        if img.has_pose and stem in stems:
+            index[image_id] = (stems.index(stem), np.array([p.xy for p in img.points2D]) - 0.5)
+    view, point, pixels, xyz = [], [], [], []
+    for n, p3d in enumerate(rec.points3D.values()):
+        xyz.append(p3d.xyz)
+        for el in p3d.track.elements:
+            if el.image_id in index:
+                v, px = index[el.image_id]
+                view.append(v)
+                point.append(n)
+                pixels.append(px[el.point2D_idx])
+    return Tracks(np.array(view), np.array(point), np.array(pixels)), np.array(xyz) * scale
 
 
 def calibrate_targetless(
@@ -159,10 +188,23 @@ def calibrate_targetless(
     per_image_cameras: bool = True,
     max_image_size: int = 1600,
     max_features: int = 4000,
+    grid: dict[str, tuple[int, int]] | None = None,
+    rig_model: str = "pinhole5",
+    fast_mapping: bool = True,
 ) -> TargetlessResult:
     """Structure from motion on ordinary scene images. ``known_distance`` = (stem_a, stem_b, metres) between two
     camera centres fixes the scale; ``per_image_cameras`` gives every image its own intrinsics (the thesis's
-    treatment of the 15 dolly views), else all images share one camera."""
+    treatment of the 15 dolly views), else all images share one camera.
+
+    ``grid`` (stem -> (physical camera, rig position)) is the rig constraint: after mapping, a bundle adjustment
+    of the feature tracks (:func:`track_bundle.bundle_adjust_tracks`, lens model ``rig_model``) holds one set of
+    intrinsics per physical camera and one relative pose per camera down the positions, with the known distance
+    for scale. ``fast_mapping`` runs COLMAP's global bundle adjustments less often (when the model has grown by
+    half, not by a tenth), refines each once and leaves redundant points out of them (COLMAP's defaults
+    otherwise): about 40 % less mapping CPU time on the dolly with the same accuracy
+    (``benchmarks/results/calib_targetless.json``)."""
+    import time
+
     import pycolmap
 
     paths = [Path(p) for p in image_paths]
@@ -171,12 +213,21 @@ def calibrate_targetless(
     folders = {p.parent.resolve() for p in paths}
     if len(folders) != 1:
         raise ValueError("targetless calibration: all images must be in one folder")
+    if grid is not None:
+        missing = sorted(p.stem for p in paths if p.stem not in grid)
+        if missing:
+            raise ValueError(f"targetless calibration: the rig grid does not place {missing[:5]}")
+        if known_distance is None:
+            raise ValueError("targetless calibration with a rig grid needs a known distance for scale")
     image_dir = folders.pop()
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
     if db.exists():
         db.unlink()
+    timing: dict[str, float] = {}
+    cpu: dict[str, float] = {}
+    t0, c0 = time.perf_counter(), time.process_time()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "OPENCV"
     extraction = pycolmap.FeatureExtractionOptions()
@@ -193,13 +244,24 @@ def calibrate_targetless(
         extraction_options=extraction,
         device=pycolmap.Device.cpu,
     )
+    timing["features"], cpu["features"] = time.perf_counter() - t0, time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    timing["matching"], cpu["matching"] = time.perf_counter() - t0, time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     opts = pycolmap.IncrementalPipelineOptions()
     opts.ba_refine_focal_length = True
     opts.ba_refine_principal_point = True
     opts.ba_refine_extra_params = True
     opts.multiple_models = False
+    if fast_mapping:
+        opts.ba_global_frames_ratio = 1.5
+        opts.ba_global_points_ratio = 1.5
+        opts.ba_global_max_refinements = 1
+        opts.ba_local_max_refinements = 1
+        opts.mapper.ba_global_ignore_redundant_points3D = True
     models = pycolmap.incremental_mapping(db, image_dir, work / "sparse", options=opts)
+    timing["mapping"], cpu["mapping"] = time.perf_counter() - t0, time.process_time() - c0
     if not models:
         raise ValueError("targetless calibration: COLMAP could not reconstruct the images (too few matches?)")
     rec = max(models.values(), key=lambda r: r.num_reg_images())
@@ -235,4 +297,25 @@ def calibrate_targetless(
         if hasattr(rec, "compute_mean_reprojection_error")
         else float("nan")
     )
-    return TargetlessResult(cams, missing, float(scale), err)
+    result = TargetlessResult(cams, missing, float(scale), err, timing, cpu, dict(cams))
+    if grid is not None:
+        from .track_bundle import bundle_adjust_tracks
+
+        t0, c0 = time.perf_counter(), time.process_time()
+        stems = sorted(cams)
+        tracks, points = _tracks_from_reconstruction(rec, stems, scale)
+        a, b, dist_m = known_distance
+        held = bundle_adjust_tracks(
+            tracks,
+            np.array([grid[s][0] for s in stems]),
+            np.array([grid[s][1] for s in stems]),
+            [cams[s] for s in stems],
+            points,
+            rig=True,
+            known_distance=(stems.index(a), stems.index(b), dist_m),
+            model=rig_model,
+        )
+        result.cameras = {s: c for s, c in zip(stems, held.cameras, strict=True)}
+        result.rig_rms_px = held.rms_px
+        timing["rig_bundle"], cpu["rig_bundle"] = time.perf_counter() - t0, time.process_time() - c0
+    return result

@@ -243,6 +243,65 @@ def assess(
         console.print(f"wrote {json_out}")
 
 
+@calib_app.command("targetless")
+def targetless(
+    images: list[Path] = typer.Argument(..., help="Ordinary scene images, all in one folder (PNG/JPEG)."),
+    known_distance: tuple[str, str, float] = typer.Option(
+        ...,
+        "--known-distance",
+        help="Two image names (without extension) and the distance in metres between their camera centres: "
+        "the scale.",
+    ),
+    grid_path: Path | None = typer.Option(
+        None,
+        "--grid",
+        help="Rig grid TOML (as for `assess`): each image's [camera, position]. Holds the rig structure: one set "
+        "of intrinsics per physical camera, one relative pose per camera down the positions.",
+    ),
+    work: Path = typer.Option(Path("colmap"), "--work", help="Folder for COLMAP's database and model."),
+    out: Path = typer.Option(Path("rig.toml"), "--out", help="Where to write the cameras (one per image)."),
+    rig_name: str = typer.Option("targetless", "--rig-name", help="Name of the rig in rig.toml."),
+) -> None:
+    """Targetless calibration by structure from motion (pycolmap: SIFT, exhaustive matching, incremental
+    mapping; about a minute for 15 images of 1280x800 on 2 cores). Every image gets its own camera in rig.toml,
+    expressed in the first image's camera frame."""
+    from teleview.calibration.assessment import load_grid
+    from teleview.calibration.targetless import calibrate_targetless
+    from teleview.rig.model import CameraSpec, Rig
+    from teleview.rig.toml_io import save_rig
+
+    stems = [p.stem for p in images]
+    for name in known_distance[:2]:
+        if name not in stems:
+            _fail(f"--known-distance: {name!r} is not one of the images ({', '.join(stems[:5])}...)")
+    if not known_distance[2] > 0:
+        _fail(f"--known-distance: the distance must be positive metres, got {known_distance[2]}")
+    grid = None
+    if grid_path is not None:
+        try:
+            cells = load_grid(grid_path, set(stems))[0]
+        except ValueError as exc:
+            _fail(str(exc))
+        grid = {name: rc for rc, name in cells.items()}
+    try:
+        res = calibrate_targetless(images, work, known_distance, grid=grid)
+    except ValueError as exc:
+        _fail(str(exc))
+    timing = ", ".join(f"{k} {v:.1f} s" for k, v in res.timing_s.items())
+    typer.echo(
+        f"registered {len(res.cameras)}/{len(images)} images, reprojection {res.mean_reprojection_error_px:.3f} px"
+        + (f", rig-constrained {res.rig_rms_px:.3f} px" if res.rig_rms_px is not None else "")
+        + f"; {timing}"
+    )
+    if res.unregistered:
+        typer.echo(f"not registered: {', '.join(res.unregistered)}")
+    first = min(res.cameras)
+    rig_from_world = res.cameras[first].camera_from_world
+    cams = {n: CameraSpec(c.with_pose(rig_from_world @ c.world_from_camera)) for n, c in res.cameras.items()}
+    save_rig(Rig(rig_name, cams), out)
+    typer.echo(f"wrote {out}")
+
+
 @calib_app.command("lidar")
 def lidar(
     rig_path: Path = typer.Argument(
