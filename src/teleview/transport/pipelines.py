@@ -25,6 +25,7 @@ __all__ = [
     "decoder_desc",
     "add_capture_time_extension",
     "pick_encoder",
+    "encoder_works",
 ]
 
 #: caps of every teleview video stream on the wire (H.264 in RTP, payload 96, capture time in extension id 1;
@@ -76,12 +77,58 @@ class Link:
     latency_ms: int = 40
 
 
-def pick_encoder(available) -> str:
-    """The first installed encoder among the hardware ones, else x264enc. ``available(name) -> bool``."""
+def pick_encoder(available, works=None) -> str:
+    """The first hardware encoder that is installed (``available(name) -> bool``) and encodes a frame
+    (``works(name) -> None``, or the reason it does not: :func:`encoder_works` by default), else x264enc.
+
+    An installed element is not a working one (a GStreamer plugin can load on a machine whose GPU, driver or
+    device node is missing or busy), so each candidate encodes one small frame before it is chosen; the reasons
+    the others were passed over are logged."""
+    import logging
+
+    works = works or encoder_works
     for name in ("nvh264enc", "vaapih264enc", "v4l2h264enc"):
         if available(name):
-            return name
+            why = works(name)
+            if why is None:
+                return name
+            logging.getLogger("teleview.transport").warning(
+                "encoder %s is installed but unusable: %s", name, why
+            )
     return "x264enc"
+
+
+def encoder_works(name: str, timeout_s: float = 5.0) -> str | None:
+    """None when encoder ``name`` turns one 320x240 test frame into H.264 here, else why not (not installed, the
+    pipeline refused to start, an error, or no output within ``timeout_s``)."""
+    from .gst import init
+
+    Gst = init()
+    if Gst.ElementFactory.find(name) is None:
+        return f"GStreamer element {name!r} is not installed"
+    try:
+        enc = encoder_desc(Codec(encoder=name, bitrate_kbps=500))
+    except ValueError as exc:
+        return str(exc)
+    desc = f"videotestsrc num-buffers=1 ! video/x-raw,width=320,height=240,framerate=25/1 ! {enc} ! fakesink"
+    try:
+        pipe = Gst.parse_launch(desc)
+    except Exception as exc:  # noqa: BLE001 - GLib.Error names the element
+        return f"cannot build a pipeline with it: {exc}"
+    try:
+        if pipe.set_state(Gst.State.PLAYING) == Gst.StateChangeReturn.FAILURE:
+            msg = pipe.get_bus().timed_pop_filtered(0, Gst.MessageType.ERROR)
+            return "it failed to start" + (f": {msg.parse_error()[0].message}" if msg else "")
+        msg = pipe.get_bus().timed_pop_filtered(
+            int(timeout_s * Gst.SECOND), Gst.MessageType.EOS | Gst.MessageType.ERROR
+        )
+        if msg is None:
+            return f"no frame out within {timeout_s:g} s"
+        if msg.type == Gst.MessageType.ERROR:
+            return f"error: {msg.parse_error()[0].message}"
+        return None
+    finally:
+        pipe.set_state(Gst.State.NULL)
 
 
 def encoder_desc(codec: Codec, name: str = "enc") -> str:
