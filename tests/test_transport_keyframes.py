@@ -283,3 +283,50 @@ def test_transport_keyframe_request_recovers_before_the_keyframe_interval():
     ):  # recovered at the periodic keyframe (KEYINT frames after the stream's first)
         assert first_clean0 - drop_seq >= 20
     assert n_bad <= n_bad0 / 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transcode", [False, True], ids=["relay", "transcode"])
+def test_transport_keyframe_request_through_a_cloud_node(transcode):
+    """camera -> cloud -> lossy relay -> display, one frame dropped after the cloud: a relaying cloud passes the
+    display's request on to the camera; a transcoding one makes the keyframe itself and leaves the camera alone."""
+    from teleview.transport.cloud_node import CloudNode, Route, Transcode
+
+    disp_port, cloud_port = _free_port(), _free_port()
+    disp = DisplaySource({"c": Link("127.0.0.1", disp_port)})
+    relay = LossyRelay(disp_port, feedback=True)
+    codec = Codec(bitrate_kbps=1500, keyint_frames=KEYINT)
+    tc = Transcode(codec=codec) if transcode else None
+    cloud = CloudNode(
+        [Route("c", Link("127.0.0.1", cloud_port), [(Link("127.0.0.1", relay.port), tc)])]
+    ).start()
+    src = Moving(["c"], W, H, 25, duration_s=3.0)
+    node = CameraNode(src, {"c": [Link("127.0.0.1", cloud_port)]}, codec).start()
+    frames = []
+    t_end = time.monotonic() + 9
+    while time.monotonic() < t_end:
+        f = disp.read(timeout_s=0.2)
+        if f is not None:
+            frames.append(f)
+        elif node.wait(0) and frames:
+            break
+    node.stop()
+    cam, cl, dst = node.stats(), cloud.stats()["c"], disp.stats()["c"]
+    cloud.stop(), disp.close(), relay.close()
+    errors = [
+        (
+            src.seq_of[f.capture_ns],
+            float(np.abs(f.image.astype(np.int16) - expected_image(src.seq_of[f.capture_ns])).mean()),
+        )
+        for f in frames
+    ]
+    assert relay.dropped > 0 and dst["keyframe_requests"]["reasons"].get("loss", 0) >= 1
+    n_bad, first_clean = _recovery_frames(errors)
+    assert first_clean is not None and first_clean - DROP_SEQ <= 10, errors[DROP_SEQ - 2 : DROP_SEQ + 15]
+    received = cl["keyframe_requests_received"][0]
+    assert received["received"] >= 1 and received["honoured"] >= 1
+    if transcode:  # the cloud's own encoder made the keyframe: no request went on to the camera
+        assert cl["keyframe_requests_sent"]["reasons"].get("downstream", 0) == 0
+    else:  # passed on upstream, and the camera made it
+        assert cl["keyframe_requests_sent"]["reasons"].get("downstream", 0) >= 1
+        assert cam["keyframe_requests"]["c"]["honoured"] >= 2  # the cloud's join + the display's loss
