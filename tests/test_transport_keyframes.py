@@ -205,7 +205,7 @@ def _free_port() -> int:
     return port
 
 
-def run_lossy(feedback: bool, seconds: float = 5.0):
+def run_lossy(feedback: bool, seconds: float = 3.0):
     port = _free_port()
     disp = DisplaySource({"c": Link("127.0.0.1", port)})
     relay = LossyRelay(port, feedback=feedback)
