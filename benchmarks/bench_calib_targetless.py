@@ -2,8 +2,9 @@
 
 The dolly's 15 views (3 cameras x 5 positions, 1280x800) are rendered looking at a textured scene and calibrated
 with pycolmap (SIFT, exhaustive matching, incremental mapping, one camera per view, scale from the known dolly
-travel), once with COLMAP's default mapping schedule (the baseline) and once with the fast one followed by the
-rig-constrained bundle adjustment of the tracks (targetless.calibrate_targetless(grid=...)); the same views of the board are calibrated target-based as 15 cameras and rig-constrained. All three are
+travel), once with COLMAP's features and default mapping schedule (the baseline), once with COLMAP's features and the fast
+schedule, and once with OpenCV's SIFT and the fast schedule (the default) followed by the rig-constrained bundle
+adjustment of the tracks (targetless.calibrate_targetless(grid=...)); the same views of the board are calibrated target-based as 15 cameras and rig-constrained. All three are
 scored against the identity constraints and the ground truth; box plots go to results/calib_methods_boxplots.png.
 
     python benchmarks/bench_calib_targetless.py   -> results/calib_targetless.json
@@ -68,19 +69,27 @@ def main() -> None:
         # baseline: COLMAP's default mapping schedule (the earlier run's settings), then the fast schedule with
         # the rig constraint afterwards, on the same images in the same run
         t0 = time.perf_counter()
-        base = calibrate_targetless(paths, Path(tmp) / "colmap_base", known, fast_mapping=False)
+        base = calibrate_targetless(
+            paths, Path(tmp) / "colmap_base", known, features="colmap", fast_mapping=False
+        )
         timing["targetless_sfm_15_views_baseline"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        res = calibrate_targetless(paths, Path(tmp) / "colmap_fast", known, fast_mapping=True, grid=grid)
+        mid = calibrate_targetless(
+            paths, Path(tmp) / "colmap_mid", known, features="colmap", fast_mapping=True
+        )
+        timing["targetless_sfm_15_views_colmap_features_fast_mapping"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = calibrate_targetless(paths, Path(tmp) / "colmap_fast", known, grid=grid)
         timing["targetless_15_views_fast_with_rig"] = time.perf_counter() - t0
-    timing["targetless_sfm_15_views_fast"] = sum(res.timing_s[k] for k in ("features", "matching", "mapping"))
-    stages = {"baseline": base.timing_s, "fast": res.timing_s}
-    stages_cpu = {"baseline": base.cpu_s, "fast": res.cpu_s}
     sfm = ("features", "matching", "mapping")
+    timing["targetless_sfm_15_views_fast"] = sum(res.timing_s[k] for k in sfm)
+    stages = {"baseline": base.timing_s, "colmap_features_fast_mapping": mid.timing_s, "fast": res.timing_s}
+    stages_cpu = {"baseline": base.cpu_s, "colmap_features_fast_mapping": mid.cpu_s, "fast": res.cpu_s}
     cpu_ratio = sum(base.cpu_s[k] for k in sfm) / sum(res.cpu_s[k] for k in sfm)
     for label, cams in (
-        ("targetless (SfM), COLMAP default schedule", base.cameras),
-        ("targetless (SfM)", res.sfm_cameras),
+        ("targetless (SfM), COLMAP features, default schedule", base.cameras),
+        ("targetless (SfM), COLMAP features, fast schedule", mid.cameras),
+        ("targetless (SfM), OpenCV features, fast schedule", res.sfm_cameras),
         ("targetless, rig-constrained", res.cameras),
     ):
         assessed.append(

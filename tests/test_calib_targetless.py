@@ -38,3 +38,37 @@ def test_render_puts_plane_points_where_the_camera_projects_them(rng):
     assert np.max(np.abs(img[rows, cols] - expected)) < 3.0
     # and outside the plane the background shows
     assert img[0, 0] == 255 or img[-1, -1] == 255
+
+
+def test_opencv_features_enter_the_colmap_database_in_colmap_form(tmp_path, rng):
+    """Keypoints and descriptors written for COLMAP's matcher: positions are OpenCV's SIFT positions (oracle:
+    cv2.SIFT on the same image) shifted by +0.5 px into COLMAP's corner convention, and scaled back when the
+    image was downscaled; descriptors are RootSIFT bytes (L1-normalised, square-rooted, times 512)."""
+    import cv2
+    import pycolmap
+
+    from teleview.calibration.targetless import _opencv_features
+
+    img = cv2.GaussianBlur(rng.integers(0, 255, (240, 320)).astype(np.uint8), (0, 0), 2.0)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "OPENCV"
+    for max_size, factor in ((1000, 1.0), (160, 0.5)):
+        db = tmp_path / f"db{max_size}.db"
+        _opencv_features(db, tmp_path, ["a.png"], pycolmap.CameraMode.PER_IMAGE, reader, max_size, 300)
+        small = (
+            img
+            if factor == 1.0
+            else cv2.resize(img, None, fx=factor, fy=factor, interpolation=cv2.INTER_AREA)
+        )
+        kps, desc = cv2.SIFT_create(nfeatures=300).detectAndCompute(small, None)
+        database = pycolmap.Database.open(db)
+        image = database.read_all_images()[0]
+        stored = np.asarray(database.read_keypoints(image.image_id))
+        stored_desc = np.asarray(database.read_descriptors(image.image_id).data)
+        database.close()
+        expected = (np.array([k.pt for k in kps]) + 0.5) / factor
+        np.testing.assert_allclose(stored[:, :2], expected, atol=1e-3)
+        root = np.sqrt(desc / desc.sum(axis=1, keepdims=True))
+        np.testing.assert_array_equal(stored_desc, np.clip(np.round(512 * root), 0, 255).astype(np.uint8))
+        assert stored_desc.max() > 50  # bytes, not a unit vector truncated to 0/1

@@ -59,7 +59,7 @@ def test_rig_constraint_reduces_the_identity_constraint_error_of_tracks(rng):
     columns and along the rows against the known spacings, and the rotations between the rigid cameras. The start
     here is rougher than COLMAP's (column distance MSE about 12 mm^2 against 0.26); on the real pycolmap run
     (benchmarks/results/calib_targetless.json) the same solve takes the column distance MSE from 0.26 to
-    0.011 mm^2 and the row distance MSE from 0.0035 to 0.00011 mm^2."""
+    0.00085 mm^2 and the row distance MSE from 0.0025 to 0.00062 mm^2."""
     cfg, data, keys, cams, pts, tracks = _dolly_tracks(rng, noise_px=0.2, n_points=2000)
     start, start_pts = _perturbed_start(rng, cams, pts)
     a, b = keys.index((0, 0)), keys.index((0, 4))

@@ -181,6 +181,55 @@ def _tracks_from_reconstruction(rec, stems: list[str], scale: float):
     return Tracks(np.array(view), np.array(point), np.array(pixels)), np.array(xyz) * scale
 
 
+def _opencv_features(db, image_dir, names, mode, reader, max_image_size: int, max_features: int) -> None:
+    """SIFT keypoints and descriptors from OpenCV into a new COLMAP database: keypoints as COLMAP's (x, y, affine
+    shape) with (0, 0) at the top-left pixel's corner, descriptors as RootSIFT bytes (COLMAP's L1_ROOT
+    normalisation, times 512, clipped to 255)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+    import pycolmap
+
+    pycolmap.Database.open(db).close()
+    pycolmap.import_images(db, image_dir, mode, names, reader)
+
+    def detect(name):
+        gray = cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
+        if gray is None:
+            raise ValueError(f"{image_dir / name}: cannot read image")
+        factor = min(1.0, max_image_size / max(gray.shape))
+        small = (
+            gray
+            if factor == 1.0
+            else cv2.resize(gray, None, fx=factor, fy=factor, interpolation=cv2.INTER_AREA)
+        )
+        kps, desc = cv2.SIFT_create(nfeatures=max_features).detectAndCompute(small, None)
+        if desc is None:
+            return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+        # pixel centres scale about -0.5: back to full resolution, then to COLMAP's corner convention
+        xy = (np.array([k.pt for k in kps]) + 0.5) / factor
+        scale = np.array([k.size for k in kps]) / (2 * factor)
+        angle = np.radians([k.angle for k in kps])
+        c, s = scale * np.cos(angle), scale * np.sin(angle)
+        keypoints = np.column_stack([xy, c, -s, s, c]).astype(np.float32)
+        root = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12))
+        return keypoints, np.clip(np.round(512 * root), 0, 255).astype(np.uint8)
+
+    database = pycolmap.Database.open(db)
+    try:
+        images = database.read_all_images()
+        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+            results = list(pool.map(detect, [im.name for im in images]))
+        for im, (keypoints, descriptors) in zip(images, results, strict=True):
+            database.write_keypoints(im.image_id, keypoints)
+            database.write_descriptors(
+                im.image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, descriptors)
+            )
+    finally:
+        database.close()
+
+
 def calibrate_targetless(
     image_paths: list[Path],
     work_dir: Path,
@@ -191,6 +240,7 @@ def calibrate_targetless(
     grid: dict[str, tuple[int, int]] | None = None,
     rig_model: str = "pinhole5",
     fast_mapping: bool = True,
+    features: str = "opencv",
 ) -> TargetlessResult:
     """Structure from motion on ordinary scene images. ``known_distance`` = (stem_a, stem_b, metres) between two
     camera centres fixes the scale; ``per_image_cameras`` gives every image its own intrinsics (the thesis's
@@ -199,7 +249,9 @@ def calibrate_targetless(
     ``grid`` (stem -> (physical camera, rig position)) is the rig constraint: after mapping, a bundle adjustment
     of the feature tracks (:func:`track_bundle.bundle_adjust_tracks`, lens model ``rig_model``) holds one set of
     intrinsics per physical camera and one relative pose per camera down the positions, with the known distance
-    for scale. ``fast_mapping`` runs COLMAP's global bundle adjustments less often (when the model has grown by
+    for scale. ``features``: ``"opencv"`` detects SIFT with OpenCV (about 3x faster on the CPU than COLMAP's own,
+    one image per thread) and writes it into COLMAP's database in COLMAP's form (RootSIFT bytes, pixel corner
+    convention); ``"colmap"`` runs COLMAP's extractor. ``fast_mapping`` runs COLMAP's global bundle adjustments less often (when the model has grown by
     half, not by a tenth), refines each once and leaves redundant points out of them (COLMAP's defaults
     otherwise): about 40 % less mapping CPU time on the dolly with the same accuracy
     (``benchmarks/results/calib_targetless.json``)."""
@@ -235,15 +287,20 @@ def calibrate_targetless(
     extraction.use_gpu = False
     extraction.sift.max_num_features = max_features
     mode = pycolmap.CameraMode.PER_IMAGE if per_image_cameras else pycolmap.CameraMode.SINGLE
-    pycolmap.extract_features(
-        db,
-        image_dir,
-        image_names=[p.name for p in paths],
-        camera_mode=mode,
-        reader_options=reader,
-        extraction_options=extraction,
-        device=pycolmap.Device.cpu,
-    )
+    if features == "opencv":
+        _opencv_features(db, image_dir, [p.name for p in paths], mode, reader, max_image_size, max_features)
+    elif features == "colmap":
+        pycolmap.extract_features(
+            db,
+            image_dir,
+            image_names=[p.name for p in paths],
+            camera_mode=mode,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
+    else:
+        raise ValueError(f"targetless calibration: features must be 'opencv' or 'colmap', got {features!r}")
     timing["features"], cpu["features"] = time.perf_counter() - t0, time.process_time() - c0
     t0, c0 = time.perf_counter(), time.process_time()
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)

@@ -263,7 +263,7 @@ def targetless(
     rig_name: str = typer.Option("targetless", "--rig-name", help="Name of the rig in rig.toml."),
 ) -> None:
     """Targetless calibration by structure from motion (pycolmap: SIFT, exhaustive matching, incremental
-    mapping; about a minute for 15 images of 1280x800 on 2 cores). Every image gets its own camera in rig.toml,
+    mapping; about 40 s for 15 images of 1280x800 on 2 cores). Every image gets its own camera in rig.toml,
     expressed in the first image's camera frame."""
     from teleview.calibration.assessment import load_grid
     from teleview.calibration.targetless import calibrate_targetless
