@@ -13,8 +13,6 @@ Every kernel body is a grid-stride ``TV_FOR_EACH(i, n)`` loop, so the host build
 
 from __future__ import annotations
 
-from .completion import _LUT_BINS, _LUT_RANGE
-
 __all__ = ["CUDA_PRELUDE", "HOST_PRELUDE", "COMPLETION_SOURCE", "module", "launch"]
 
 CUDA_PRELUDE = r"""
@@ -40,8 +38,6 @@ static inline int atomicAdd(int* a, int v) { int o = *a; *a += v; return o; }
 """
 
 COMPLETION_SOURCE = r"""
-#define TV_BINS @BINS@
-#define TV_RANGE_OVER_BINS @RANGE_OVER_BINS@f
 
 // completion._push_all: one coarse cell per i; products in float, sums in double, in the numba loop's order
 template <typename C, typename G>
@@ -95,11 +91,11 @@ __device__ void tv_push(const float* val, const float* wgt, const C* col, const 
     }
 }
 
-// completion._pull_bilinear: one fine pixel per i, float32 weights and the colour-weight table
+// completion._pull_bilinear: one fine pixel per i, float32 weights, colour weight (1 / (1 + d^2 / sigma^2))^2
 template <typename G>
 __device__ void tv_pull(const float* val, const float* wgt, const G* guide, const unsigned char* ign,
-                        const float* cval, const unsigned char* cok, const float* ccol, const float* lut,
-                        int h, int w, int hc, int wc, float scale, float* out, unsigned char* ok) {
+                        const float* cval, const unsigned char* cok, const float* ccol,
+                        int h, int w, int hc, int wc, float inv_s2, float* out, unsigned char* ok) {
     TV_FOR_EACH(i, (long long)h * w) {
         if (wgt[i] > 0.0f) {
             out[i] = val[i];
@@ -132,13 +128,8 @@ __device__ void tv_pull(const float* val, const float* wgt, const G* guide, cons
                     ww = ws;
                 } else {
                     float e0 = ccol[3 * k] - g0, e1 = ccol[3 * k + 1] - g1, e2 = ccol[3 * k + 2] - g2;
-                    float d2 = (e0 * e0 + e1 * e1 + e2 * e2) * scale;
-                    if (d2 < TV_BINS) {
-                        ww = ws * lut[(int)d2] + 1e-12f;
-                    } else {
-                        float wcol = 1.0f / (1.0f + d2 * TV_RANGE_OVER_BINS);
-                        ww = ws * wcol * wcol + 1e-12f;
-                    }
+                    float wcol = 1.0f / (1.0f + (e0 * e0 + e1 * e1 + e2 * e2) * inv_s2);
+                    ww = ws * wcol * wcol + 1e-12f;
                 }
                 sw += ww;
                 sv += ww * cval[k];
@@ -168,17 +159,17 @@ extern "C" __global__ void tv_push_f32(const float* val, const float* wgt, const
 }
 extern "C" __global__ void tv_pull_u8(const float* val, const float* wgt, const unsigned char* guide,
                                       const unsigned char* ign, const float* cval, const unsigned char* cok,
-                                      const float* ccol, const float* lut, int h, int w, int hc, int wc,
-                                      float scale, float* out, unsigned char* ok) {
-    tv_pull<unsigned char>(val, wgt, guide, ign, cval, cok, ccol, lut, h, w, hc, wc, scale, out, ok);
+                                      const float* ccol, int h, int w, int hc, int wc,
+                                      float inv_s2, float* out, unsigned char* ok) {
+    tv_pull<unsigned char>(val, wgt, guide, ign, cval, cok, ccol, h, w, hc, wc, inv_s2, out, ok);
 }
 extern "C" __global__ void tv_pull_f32(const float* val, const float* wgt, const float* guide,
                                        const unsigned char* ign, const float* cval, const unsigned char* cok,
-                                       const float* ccol, const float* lut, int h, int w, int hc, int wc,
-                                       float scale, float* out, unsigned char* ok) {
-    tv_pull<float>(val, wgt, guide, ign, cval, cok, ccol, lut, h, w, hc, wc, scale, out, ok);
+                                       const float* ccol, int h, int w, int hc, int wc,
+                                       float inv_s2, float* out, unsigned char* ok) {
+    tv_pull<float>(val, wgt, guide, ign, cval, cok, ccol, h, w, hc, wc, inv_s2, out, ok);
 }
-""".replace("@BINS@", str(_LUT_BINS)).replace("@RANGE_OVER_BINS@", repr(_LUT_RANGE / _LUT_BINS))
+"""
 
 _MODULES: dict[str, object] = {}
 _BLOCK = 256

@@ -231,34 +231,33 @@ def _pull(
                 out[r, c] = 0.0
 
 
-_LUT_BINS = 4096
-_LUT_RANGE = 64.0  # colour distance^2 / sigma^2 covered by the table; beyond it the weight is computed
-
-
-@njit(cache=True, nogil=True)
-def _colour_lut():
-    lut = np.empty(_LUT_BINS + 1, np.float32)
-    for i in range(_LUT_BINS + 1):
-        q = i * (_LUT_RANGE / _LUT_BINS)
-        wc = 1.0 / (1.0 + q)
-        lut[i] = wc * wc
-    return lut
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _colour_weight(coarse_col, rr, cc, g0, g1, g2, inv_s2, ws):
+    """Bilinear weight ``ws`` times the colour weight (1 / (1 + d^2 / sigma^2))^2 of coarse cell (rr, cc)."""
+    e0 = coarse_col[rr, cc, 0] - g0
+    e1 = coarse_col[rr, cc, 1] - g1
+    e2 = coarse_col[rr, cc, 2] - g2
+    wcol = np.float32(1.0) / (np.float32(1.0) + (e0 * e0 + e1 * e1 + e2 * e2) * inv_s2)
+    return ws * wcol * wcol + np.float32(1e-12)
 
 
 @njit(cache=True, nogil=True, fastmath=True)
 def _pull_bilinear(
-    val, wgt, guide, ignore, coarse_val, coarse_ok, coarse_col, inv_sigma2, lut, out, ok, r_lo, r_hi
+    val, wgt, guide, ignore, coarse_val, coarse_ok, coarse_col, inv_sigma2, out, ok, r_lo, r_hi
 ):
-    """The 2x2 (bilinear parents) pull of :func:`_pull`, specialised: float32 and a table for the colour weight.
-    Rows r_lo..r_hi, written into ``out`` (every pixel) and the zeroed ``ok``."""
+    """The 2x2 (bilinear parents) pull of :func:`_pull`, specialised in float32, with a branch-free path for a
+    pixel whose four parents all exist and hold values. Rows r_lo..r_hi, written into ``out`` (every pixel) and
+    the zeroed ``ok``."""
     h, w = val.shape
     hc, wc = coarse_val.shape
-    scale = np.float32(inv_sigma2 * _LUT_BINS / _LUT_RANGE)
-    top = _LUT_BINS
+    inv_s2 = np.float32(inv_sigma2)
+    one = np.float32(1.0)
+    base = np.float32(0.05)
     for r in range(r_lo, r_hi):
         yr = (r + 0.5) * 0.5 - 0.5
         r0 = int(np.floor(yr))
         fy = np.float32(yr - r0)
+        row_inside = r0 >= 0 and r0 + 1 < hc
         for c in range(w):
             if wgt[r, c] > 0:
                 out[r, c] = val[r, c]
@@ -270,6 +269,30 @@ def _pull_bilinear(
             g0 = np.float32(guide[r, c, 0])
             g1 = np.float32(guide[r, c, 1])
             g2 = np.float32(guide[r, c, 2])
+            if (
+                row_inside
+                and c0 >= 0
+                and c0 + 1 < wc
+                and ignore[r, c] == 0
+                and coarse_ok[r0, c0] != 0
+                and coarse_ok[r0, c0 + 1] != 0
+                and coarse_ok[r0 + 1, c0] != 0
+                and coarse_ok[r0 + 1, c0 + 1] != 0
+            ):
+                w00 = _colour_weight(coarse_col, r0, c0, g0, g1, g2, inv_s2, (one - fx) * (one - fy) + base)
+                w01 = _colour_weight(coarse_col, r0, c0 + 1, g0, g1, g2, inv_s2, fx * (one - fy) + base)
+                w10 = _colour_weight(coarse_col, r0 + 1, c0, g0, g1, g2, inv_s2, (one - fx) * fy + base)
+                w11 = _colour_weight(coarse_col, r0 + 1, c0 + 1, g0, g1, g2, inv_s2, fx * fy + base)
+                sw = w00 + w01 + w10 + w11
+                sv = (
+                    w00 * coarse_val[r0, c0]
+                    + w01 * coarse_val[r0, c0 + 1]
+                    + w10 * coarse_val[r0 + 1, c0]
+                    + w11 * coarse_val[r0 + 1, c0 + 1]
+                )
+                out[r, c] = sv / sw
+                ok[r, c] = 1
+                continue
             ign = ignore[r, c] != 0
             sw = np.float32(0.0)
             sv = np.float32(0.0)
@@ -277,27 +300,14 @@ def _pull_bilinear(
                 rr = r0 + dr
                 if rr < 0 or rr >= hc:
                     continue
-                wy = fy if dr == 1 else np.float32(1.0) - fy
+                wy = fy if dr == 1 else one - fy
                 for dc in range(2):
                     cc = c0 + dc
                     if cc < 0 or cc >= wc or coarse_ok[rr, cc] == 0:
                         continue
-                    wx = fx if dc == 1 else np.float32(1.0) - fx
-                    ws = wx * wy + np.float32(0.05)
-                    if ign:
-                        ww = ws
-                    else:
-                        e0 = coarse_col[rr, cc, 0] - g0
-                        e1 = coarse_col[rr, cc, 1] - g1
-                        e2 = coarse_col[rr, cc, 2] - g2
-                        d2 = (e0 * e0 + e1 * e1 + e2 * e2) * scale
-                        if d2 < top:
-                            ww = ws * lut[int(d2)] + np.float32(1e-12)
-                        else:
-                            wcol = np.float32(1.0) / (
-                                np.float32(1.0) + d2 * np.float32(_LUT_RANGE / _LUT_BINS)
-                            )
-                            ww = ws * wcol * wcol + np.float32(1e-12)
+                    wx = fx if dc == 1 else one - fx
+                    ws = wx * wy + base
+                    ww = ws if ign else _colour_weight(coarse_col, rr, cc, g0, g1, g2, inv_s2, ws)
                     sw += ww
                     sv += ww * coarse_val[rr, cc]
             if sw > 0:
@@ -322,9 +332,6 @@ def _pull_colour(wgt, col, coarse_col, coarse_ok):
             for k in range(3):
                 out[r, c, k] = coarse_col[rr, cc, k]
     return out
-
-
-_LUT = _colour_lut()
 
 
 _SPLIT_MIN_PIXELS = 60_000  # levels smaller than this run in one thread (the hand-off would cost more)
@@ -386,17 +393,16 @@ def _guided(
     if not wgts[-1].any():
         return np.zeros_like(val)
     inv_sigma2 = 1.0 / (cfg.colour_sigma * cfg.colour_sigma)
-    lut = _LUT
     top = len(vals) - 1
     cur_val = vals[top]
     cur_ok = (wgts[top] > 0).astype(np.uint8)
     cur_col = cols[top]
-    kernel, extra = (_pull_bilinear, lut) if cfg.radius == 0 else (_pull, int(cfg.radius))
+    kernel, extra = (_pull_bilinear, ()) if cfg.radius == 0 else (_pull, (int(cfg.radius),))
     for lvl in range(top - 1, -1, -1):
         hh, ww = vals[lvl].shape
         new_val = np.empty((hh, ww), np.float32)
         new_ok = np.zeros((hh, ww), np.uint8)
-        args = (vals[lvl], wgts[lvl], guides[lvl], ignores[lvl], cur_val, cur_ok, cur_col, inv_sigma2, extra)
+        args = (vals[lvl], wgts[lvl], guides[lvl], ignores[lvl], cur_val, cur_ok, cur_col, inv_sigma2, *extra)
         _by_rows(kernel, hh, ww, nt, *args, new_val, new_ok)
         if lvl > 0:
             # coarse cells without samples inherit their colour from what filled them (their parent's samples)

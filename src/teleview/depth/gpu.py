@@ -27,8 +27,6 @@ import numpy as np
 
 from .completion import (
     _DIAMOND5,
-    _LUT_BINS,
-    _LUT_RANGE,
     METHODS,
     CompletionConfig,
 )
@@ -174,15 +172,15 @@ def _parents(xp, n_fine: int, n_coarse: int):
     return idx, inside, frac
 
 
-def _pull_bilinear(xp, val, wgt, guide, ignore, cval, cok, ccol, inv_sigma2, lut):
-    """``completion._pull_bilinear``: float32 weights (bilinear + 0.05) times the colour-weight table."""
+def _pull_bilinear(xp, val, wgt, guide, ignore, cval, cok, ccol, inv_sigma2):
+    """``completion._pull_bilinear``: float32 weights (bilinear + 0.05) times (1 / (1 + d^2 / sigma^2))^2."""
     h, w = val.shape
     hc, wc = cval.shape
     ridx, rin, fy = _parents(xp, h, hc)
     cidx, cin, fx = _parents(xp, w, wc)
     g = guide.astype(_F32)
     ign = ignore != 0
-    scale = _F32(inv_sigma2 * _LUT_BINS / _LUT_RANGE)
+    inv_s2 = _F32(inv_sigma2)
     one = _F32(1.0)
     sw = xp.zeros((h, w), _F32)
     sv = xp.zeros((h, w), _F32)
@@ -194,11 +192,10 @@ def _pull_bilinear(xp, val, wgt, guide, ignore, cval, cok, ccol, inv_sigma2, lut
             ok = rin[dr][:, None] & cin[dc][None, :] & (cok[rr, cc] != 0)
             ws = wx[None, :] * wy[:, None] + _F32(0.05)
             e = ccol[rr, cc] - g
-            d2 = (e[..., 0] * e[..., 0] + e[..., 1] * e[..., 1] + e[..., 2] * e[..., 2]) * scale
-            in_table = d2 < _LUT_BINS
-            bins = xp.where(in_table, d2, _F32(0)).astype(np.int64)
-            wcol = one / (one + d2 * _F32(_LUT_RANGE / _LUT_BINS))
-            wc_w = xp.where(in_table, ws * lut[bins], ws * wcol * wcol) + _F32(1e-12)
+            wcol = one / (
+                one + (e[..., 0] * e[..., 0] + e[..., 1] * e[..., 1] + e[..., 2] * e[..., 2]) * inv_s2
+            )
+            wc_w = ws * wcol * wcol + _F32(1e-12)
             ww = xp.where(ign, ws, wc_w)
             sw = sw + xp.where(ok, ww, _F32(0))
             sv = sv + xp.where(ok, ww * cval[rr, cc], _F32(0))
@@ -257,20 +254,6 @@ def _pull_colour(xp, wgt, col, ccol):
     return xp.where((wgt > 0)[..., None], col, ccol[rr[:, None], cc[None, :]])
 
 
-_LUTS: dict[str, object] = {}
-
-
-def _colour_lut(xp):
-    """``completion._colour_lut``: (1 / (1 + q))^2 at q = i * range / bins, in float64, stored float32; one copy
-    per array module (on the device for CuPy)."""
-    lut = _LUTS.get(xp.__name__)
-    if lut is None:
-        q = np.arange(_LUT_BINS + 1) * (_LUT_RANGE / _LUT_BINS)
-        wc = 1.0 / (1.0 + q)
-        lut = _LUTS[xp.__name__] = xp.asarray((wc * wc).astype(_F32))
-    return lut
-
-
 def _fused(xp) -> bool:
     return FUSED_KERNELS and xp is not np
 
@@ -293,7 +276,7 @@ def _push_fused(xp, val, wgt, col, guide, ignore):
     return v2, w2a, c2, g2, i2, bool((w2a > 0).all())
 
 
-def _pull_fused(xp, val, wgt, guide, ignore, cval, cok, ccol, inv_sigma2, lut):
+def _pull_fused(xp, val, wgt, guide, ignore, cval, cok, ccol, inv_sigma2):
     """:func:`_pull_bilinear` as one kernel (``_cuda.COMPLETION_SOURCE`` ``tv_pull_*``)."""
     from . import _cuda
 
@@ -301,10 +284,9 @@ def _pull_fused(xp, val, wgt, guide, ignore, cval, cok, ccol, inv_sigma2, lut):
     hc, wc = cval.shape
     out, ok = xp.empty((h, w), _F32), xp.empty((h, w), np.uint8)
     name = "tv_pull_u8" if guide.dtype == np.uint8 else "tv_pull_f32"
-    scale = _F32(inv_sigma2 * _LUT_BINS / _LUT_RANGE)
-    args = (val, wgt, xp.ascontiguousarray(guide), ignore, cval, cok, xp.ascontiguousarray(ccol), lut)
+    args = (val, wgt, xp.ascontiguousarray(guide), ignore, cval, cok, xp.ascontiguousarray(ccol))
     ints = tuple(np.int32(v) for v in (h, w, hc, wc))
-    _cuda.launch(_cuda.COMPLETION_SOURCE, name, h * w, (*args, *ints, scale, out, ok))
+    _cuda.launch(_cuda.COMPLETION_SOURCE, name, h * w, (*args, *ints, _F32(inv_sigma2), out, ok))
     return out, ok
 
 
@@ -328,13 +310,12 @@ def _guided(xp, s, image, cfg: CompletionConfig, ignore):
     if not bool((wgts[-1] > 0).any()):
         return xp.zeros(s.shape, _F32)
     inv_sigma2 = 1.0 / (cfg.colour_sigma * cfg.colour_sigma)
-    lut = _colour_lut(xp)
     top = len(vals) - 1
     cur_val, cur_ok, cur_col = vals[top], (wgts[top] > 0).astype(np.uint8), cols[top]
     for lvl in range(top - 1, -1, -1):
         args = (xp, vals[lvl], wgts[lvl], guides[lvl], ignores[lvl], cur_val, cur_ok, cur_col, inv_sigma2)
         if cfg.radius == 0:
-            new_val, new_ok = (_pull_fused if _fused(xp) else _pull_bilinear)(*args, lut)
+            new_val, new_ok = (_pull_fused if _fused(xp) else _pull_bilinear)(*args)
         else:
             new_val, new_ok = _pull_radius(*args, int(cfg.radius))
         if lvl > 0:
