@@ -183,13 +183,15 @@ def test_rig_without_lidar_is_refused_at_construction(drift):
         ViewPipeline(Rig("r", dict(drift.rig.cameras)), warm_up=False)
 
 
-def test_two_threads_give_the_serial_result(drift, pipe):
-    """The threaded schedule (other cameras splatted while A's occluder is refilled, views composed in parallel)
-    must change the timing only: the serial pipeline is the oracle, compared pixel for pixel."""
+def test_two_threads_give_the_serial_result(drift):
+    """Threads (the cameras' completions, then the novel views, in parallel) must change the timing only: the
+    serial pipeline, its completions in one thread too, is the oracle, compared pixel for pixel."""
+    from teleview.depth import CompletionConfig
+
+    serial = ViewPipeline(drift.rig, PipelineConfig(threads=1, completion_config=CompletionConfig(threads=1)))
     threaded = ViewPipeline(drift.rig, PipelineConfig(threads=2))
-    pipe.reset()
     for seq, scan in ((0, drift.lidar_scan(0)), (1, None), (3, drift.lidar_scan(1))):
-        a = pipe.process(_frames(drift, seq), scan)
+        a = serial.process(_frames(drift, seq), scan)
         b = threaded.process(_frames(drift, seq), scan)
         assert a.flags == b.flags == []
         np.testing.assert_array_equal(a.augmented, b.augmented)

@@ -334,8 +334,8 @@ def pipeline_speed(
         "malloc_tuned": tune_allocator(),
     }
     variants = [(m, PipelineConfig(completion=m)) for m in methods]
-    if "guided" in methods:  # the same pipeline with completion and novel views in two threads
-        variants.append(("guided_2_threads", PipelineConfig(completion="guided", threads=2)))
+    if "guided" in methods:  # the same pipeline with completion and novel views in one thread (the baseline)
+        variants.append(("guided_1_thread", PipelineConfig(completion="guided", threads=1)))
     for method, config in variants:
         t0 = time.perf_counter()
         pipe = ViewPipeline(drift.rig, config)
@@ -452,7 +452,7 @@ def format_table(r: dict) -> str:
         f"{w['psnr_db_all_holes_filled']:.1f} dB all (unwarped {w['psnr_db_unwarped_left']:.1f} dB)"
     )
     s = r["pipeline_speed"]
-    for k in ("guided", "ipbasic", "guided_2_threads"):
+    for k in ("guided", "ipbasic", "guided_1_thread"):
         if k in s:
             md = s[k]["median_ms"]
             lines.append(

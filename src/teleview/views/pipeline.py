@@ -47,7 +47,7 @@ from teleview.sensors import Frame, Scan
 
 from ._grids import normalised_grid, resize_to
 from .gpu import render as gpu_render
-from .novel import RenderConfig, compose, render, splat_camera
+from .novel import RenderConfig, render
 from .occluder import OccluderConfig, lidar_points_in_rig, occluder_mask, points_in_occluders, remove_occluder
 
 __all__ = [
@@ -70,9 +70,9 @@ class PipelineConfig:
     picks the rig's first and second camera. ``depth_scale``: depth images are computed at this fraction of each
     camera's resolution. ``novel_scale``: novel views at this fraction of camera A's resolution.
     ``max_scan_age_ms``: a scan older than this (against the newest frame) is still used but flagged stale.
-    ``threads``: the cameras' completions, camera A's occluder refill with the other cameras' splats, and the
-    novel views each run in this many threads (1 = the stages one after another, each completion splitting its
-    large levels over ``completion_config.threads``). The output does not depend on it.
+    ``threads``: the cameras' completions and the novel views each run in this many threads (1 = one after
+    another, each completion then splitting its large levels over ``completion_config.threads``). The output does
+    not depend on it.
     ``backend``: ``"cpu"`` (numba/OpenCV), ``"gpu"`` (completion and novel views through CuPy,
     :mod:`teleview.depth.gpu` and :mod:`teleview.views.gpu`; refused when CuPy or a CUDA device is missing) or
     ``"auto"`` (the GPU when one is present, else the CPU).
@@ -90,7 +90,7 @@ class PipelineConfig:
     occluder: OccluderConfig | None = None
     render: RenderConfig = field(default_factory=RenderConfig)
     max_scan_age_ms: float = 250.0
-    threads: int = 1
+    threads: int = 2
     backend: str = "auto"
 
 
@@ -518,59 +518,6 @@ class ViewPipeline:
             srcs[self.camera_a] = resize_to(augmented, dcam.height, dcam.width)
         return srcs
 
-    def _views_parallel(self, images, depths, smalls, work, flags, counts, stage_ms):
-        """Occluder removal and novel views with ``threads`` workers: the other cameras are splatted into every
-        view while camera A's occluder is refilled here, then A is splatted and each view composed in parallel.
-        ``stage_ms["occluder"]`` is the refill's own time, ``stage_ms["novel"]`` the rest of the phase's wall time
-        (the stages overlap)."""
-        rig, cfg, a = self.rig, self.config, self.camera_a
-        pool = self._get_pool()
-        skip = {n: m for n, m in work["masks_small"].items() if n != a}
-        order = [n for n in images if n in depths]
-        t_phase = time.perf_counter()
-        futures = {}
-        for vname, vcam in self.novel_cameras.items():
-            for n in order:
-                if n != a:
-                    futures[vname, n] = pool.submit(
-                        _capture,
-                        splat_camera,
-                        rig,
-                        n,
-                        smalls.get(n, images[n]),
-                        depths[n],
-                        vcam,
-                        cfg.render,
-                        skip.get(n),
-                    )
-        t0 = time.perf_counter()
-        augmented, mask_a = self._occluder(images, depths, work, flags, counts)
-        occ_ms = _ms(t0)
-        stage_ms["occluder"] += occ_ms
-        if a in order:
-            src_a = self._novel_sources({a: images[a]}, smalls, augmented, mask_a)[a]
-            for vname, vcam in self.novel_cameras.items():
-                futures[vname, a] = pool.submit(
-                    _capture, splat_camera, rig, a, src_a, depths[a], vcam, cfg.render, None
-                )
-
-        def compose_view(vname, vcam):
-            splats = []
-            for n in order:
-                ok, value = futures[vname, n].result()
-                if not ok:
-                    raise value
-                splats.append(value)
-            return compose(splats, vcam, cfg.render)
-
-        jobs = {vname: (compose_view, (vname, vcam)) for vname, vcam in self.novel_cameras.items()}
-        novel = {}
-        for vname, rr in self._stage_many("novel", flags, jobs).items():
-            novel[vname] = rr.image
-            counts[f"novel_{vname}_holes"] = rr.n_holes
-        stage_ms["novel"] = _ms(t_phase) - occ_ms
-        return augmented, mask_a, novel
-
     def process(self, frames: Mapping[str, Frame | None], scan: Scan | None = None) -> ViewResult:
         """One output frame from the latest frame of each camera and the newest scan (``None``: reuse the last)."""
         t_total = time.perf_counter()
@@ -645,29 +592,25 @@ class ViewPipeline:
                 depths[name] = dense
         stage_ms["complete"] += _ms(t0)
 
-        # 5-6. occluder removal in camera A, novel views
-        if cfg.threads > 1 and en["novel"] and depths and self.backend == "cpu":
-            augmented, mask_a, novel = self._views_parallel(
-                images, depths, smalls, work, flags, counts, stage_ms
-            )
-        else:
-            t0 = time.perf_counter()
-            augmented, mask_a = self._occluder(images, depths, work, flags, counts)
-            stage_ms["occluder"] += _ms(t0)
-            novel = {}
-            t0 = time.perf_counter()
-            if en["novel"] and depths:
-                srcs = self._novel_sources(images, smalls, augmented, mask_a)
-                skip = {n: m for n, m in masks_small.items() if n != self.camera_a}
-                render_fn = gpu_render if self.backend == "gpu" else render
-                jobs = {
-                    vname: (render_fn, (rig, srcs, depths, vcam, cfg.render, skip))
-                    for vname, vcam in self.novel_cameras.items()
-                }
-                for vname, rr in self._stage_many("novel", flags, jobs).items():
-                    novel[vname] = rr.image
-                    counts[f"novel_{vname}_holes"] = rr.n_holes
-            stage_ms["novel"] = _ms(t0)
+        # 5. occluder removal in camera A
+        t0 = time.perf_counter()
+        augmented, mask_a = self._occluder(images, depths, work, flags, counts)
+        stage_ms["occluder"] += _ms(t0)
+        # 6. novel views (in parallel threads when threads > 1)
+        novel = {}
+        t0 = time.perf_counter()
+        if en["novel"] and depths:
+            srcs = self._novel_sources(images, smalls, augmented, mask_a)
+            skip = {n: m for n, m in masks_small.items() if n != self.camera_a}
+            render_fn = gpu_render if self.backend == "gpu" else render
+            jobs = {
+                vname: (render_fn, (rig, srcs, depths, vcam, cfg.render, skip))
+                for vname, vcam in self.novel_cameras.items()
+            }
+            for vname, rr in self._stage_many("novel", flags, jobs).items():
+                novel[vname] = rr.image
+                counts[f"novel_{vname}_holes"] = rr.n_holes
+        stage_ms["novel"] = _ms(t0)
         stage_ms["depth"] = sum(stage_ms[k] for k in ("filter", "project", "pierce", "ground", "complete"))
         stage_ms["total"] = _ms(t_total)
         self.frames_processed += 1
