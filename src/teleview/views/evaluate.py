@@ -68,7 +68,7 @@ def _timed(fn, repeat: int = 5):
     return out, float(np.median(times))
 
 
-def _timed_side_by_side(fns: dict, repeat: int = 7) -> tuple[dict, dict]:
+def _timed_side_by_side(fns: dict, repeat: int = 21) -> tuple[dict, dict]:
     """Median ms of each function, the repeats interleaved (A B A B ...) so a change in machine load hits all."""
     outs = {k: f() for k, f in fns.items()}
     times: dict = {k: [] for k in fns}
@@ -90,7 +90,7 @@ def _motorcycle():
     return left, right, disp, valid, depth
 
 
-def completion_middlebury(repeat: int = 7) -> dict:
+def completion_middlebury(repeat: int = 21) -> dict:
     left, _, disp, valid, depth = _motorcycle()
     sampled = np.zeros_like(valid)
     sampled[::6, ::2] = True
@@ -139,7 +139,7 @@ def _kitti_frame(root: Path, fid: str):
     return img, depth
 
 
-def completion_kitti(data_dir: Path, repeat: int = 7) -> dict:
+def completion_kitti(data_dir: Path, repeat: int = 21) -> dict:
     root = Path(data_dir) / "kitti" / "object"
     out = {}
     for fid in ("000000", "000001"):
