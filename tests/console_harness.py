@@ -96,3 +96,49 @@ def browser_page(viewport=(1600, 900)):
             yield page
         finally:
             ctx.close()
+
+
+# -- checks on a console page (a Playwright page or tests/firefox_harness.py's FirefoxPage: the same calls) --------
+def canvas_digest(page, stream: str) -> str:
+    """SHA-256 of the PNG of stream ``stream``'s tile canvas."""
+    import hashlib
+
+    data = page.evaluate(
+        """(name) => document.querySelector(`.tile[data-stream="${name}"] canvas`).toDataURL('image/png')""",
+        stream,
+    )
+    return hashlib.sha256(data.encode()).hexdigest()
+
+
+def frames_shown(page, stream: str) -> int:
+    """Frames the page has presented for ``stream`` so far."""
+    return page.evaluate("(s) => (window.teleview.summary()[s] || {frames: 0}).frames", stream)
+
+
+def wait_frames(page, stream: str, more_than: int, timeout_s: float = 30.0) -> int:
+    """Wait until ``stream`` has presented more than ``more_than`` frames; its count, or AssertionError."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        n = frames_shown(page, stream)
+        if n > more_than:
+            return n
+        time.sleep(0.1)
+    raise AssertionError(
+        f"stream {stream} did not advance past {more_than} frames in {timeout_s} s; "
+        f"summary {page.evaluate('window.teleview.summary()')}"
+    )
+
+
+def assert_every_stream_advances(page, streams, within_s: float = 20.0) -> None:
+    """Every stream presents more frames and its picture changes (the sim's people and vehicle move, so each
+    picture changes within a few seconds: they walk in)."""
+    first = {s: wait_frames(page, s, 2) for s in streams}
+    digests = {s: canvas_digest(page, s) for s in streams}
+    for s in streams:
+        wait_frames(page, s, first[s] + 5)
+    unchanged = set(streams)
+    deadline = time.monotonic() + within_s
+    while unchanged and time.monotonic() < deadline:
+        unchanged = {s for s in unchanged if canvas_digest(page, s) == digests[s]}
+        time.sleep(0.5)
+    assert not unchanged, f"pictures did not change: {unchanged}"

@@ -8,12 +8,17 @@ instead of showing blank tiles and remaking decoders in a loop.
 
 from __future__ import annotations
 
-import hashlib
 import re
 import time
 
 import pytest
-from console_harness import RunningConsole
+from console_harness import (
+    RunningConsole,
+    assert_every_stream_advances,
+    canvas_digest,
+    frames_shown,
+    wait_frames,
+)
 from firefox_harness import FIREFOX, MISSING, firefox_page
 
 from teleview.sim import SimConfig, SimSource
@@ -43,31 +48,6 @@ def firefox():
         yield page
 
 
-def _canvas_digest(page, stream: str) -> str:
-    data = page.evaluate(
-        """(name) => document.querySelector(`.tile[data-stream="${name}"] canvas`).toDataURL('image/png')""",
-        stream,
-    )
-    return hashlib.sha256(data.encode()).hexdigest()
-
-
-def _frames(page, stream: str) -> int:
-    return page.evaluate("(s) => (window.teleview.summary()[s] || {frames: 0}).frames", stream)
-
-
-def _wait_frames(page, stream: str, more_than: int, timeout_s: float = 30.0) -> int:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        n = _frames(page, stream)
-        if n > more_than:
-            return n
-        time.sleep(0.1)
-    raise AssertionError(
-        f"stream {stream} did not advance past {more_than} frames in {timeout_s} s in Firefox; "
-        f"summary {page.evaluate('window.teleview.summary()')}; console {page.console_messages[-5:]}"
-    )
-
-
 def test_firefox_page_shows_every_stream_advancing_with_a_latency_readout(firefox, artifacts_dir):
     page = firefox
     with RunningConsole(_sim_source()) as c:
@@ -78,17 +58,7 @@ def test_firefox_page_shows_every_stream_advancing_with_a_latency_readout(firefo
         )
         streams = page.evaluate("window.teleview.state.streams.map(s => s.info.name)")
         assert {"cam_a", "cam_b", "augmented", "depth"} <= set(streams), streams
-        first = {s: _wait_frames(page, s, 2) for s in streams}
-        digests = {s: _canvas_digest(page, s) for s in streams}
-        for s in streams:  # every video advances: more frames and a changed picture
-            _wait_frames(page, s, first[s] + 5)
-        # the scene's people and vehicle move, so each picture changes (within a few seconds: they walk in)
-        unchanged = set(streams)
-        deadline = time.monotonic() + 20
-        while unchanged and time.monotonic() < deadline:
-            unchanged = {s for s in unchanged if _canvas_digest(page, s) == digests[s]}
-            time.sleep(0.5)
-        assert not unchanged, f"pictures did not change in Firefox: {unchanged}"
+        assert_every_stream_advances(page, streams)
         latency = page.inner_text("#latency")
         assert re.fullmatch(r"\d+(\.\d+)?", latency), latency
         assert float(latency) > 0
@@ -110,25 +80,25 @@ def test_firefox_toggling_an_augmentation_changes_its_view(firefox):
         page.wait_for_selector(".tile canvas")
         page.wait_for_selector("#toggle-occluder_removal")
         aug, view = "occluder_removal", "augmented"
-        _wait_frames(page, view, 3)
+        wait_frames(page, view, 3)
         assert c.engine.producer.augmentations[aug] is True
         page.set_checked(f"#toggle-{aug}", False)  # a real mouse click on the checkbox
         deadline = time.monotonic() + 10
         while c.engine.producer.augmentations[aug] and time.monotonic() < deadline:
             time.sleep(0.05)
         assert c.engine.producer.augmentations[aug] is False
-        _wait_frames(page, view, _frames(page, view) + 3)
+        wait_frames(page, view, frames_shown(page, view) + 3)
         off_image = c.engine.last_images[view].copy()
-        off_digest = _canvas_digest(page, view)
+        off_digest = canvas_digest(page, view)
         page.set_checked(f"#toggle-{aug}", True)
         while not c.engine.producer.augmentations[aug] and time.monotonic() < deadline + 10:
             time.sleep(0.05)
         assert c.engine.producer.augmentations[aug] is True
-        _wait_frames(page, view, _frames(page, view) + 3)
+        wait_frames(page, view, frames_shown(page, view) + 3)
         on_image = c.engine.last_images[view]
         changed = (abs(on_image.astype(int) - off_image.astype(int)).max(axis=2) > 40).mean()
         assert changed > 0.01, f"only {changed:.2%} of the {view} pixels changed when toggling {aug}"
-        assert _canvas_digest(page, view) != off_digest, "Firefox's augmented canvas did not change"
+        assert canvas_digest(page, view) != off_digest, "Firefox's augmented canvas did not change"
 
 
 def test_firefox_without_h264_says_so_instead_of_blank_tiles():
@@ -174,7 +144,7 @@ def test_firefox_dragging_a_novel_view_turns_it_and_the_wheel_moves_it(firefox):
         page.wait_for_selector(".tile.novel canvas")
         view = page.evaluate("document.querySelector('.tile.novel').dataset.stream")
         canvas = f'.tile[data-stream="{view}"] canvas'
-        _wait_frames(page, view, 3)
+        wait_frames(page, view, 3)
         before = c.engine.last_images[view].copy()
         page.drag(canvas, 100, 0)
         deadline = time.monotonic() + 10
@@ -194,7 +164,7 @@ def test_firefox_dragging_a_novel_view_turns_it_and_the_wheel_moves_it(firefox):
             time.sleep(0.05)
         assert producer.novel_views[view]["x_m"] == pytest.approx(-0.25), producer.novel_views[view]
         assert page.evaluate("window.__wheel") is True, "the wheel over a novel view must not scroll the page"
-        _wait_frames(page, view, _frames(page, view) + 3)
+        wait_frames(page, view, frames_shown(page, view) + 3)
         after = c.engine.last_images[view]
         changed = (abs(after.astype(int) - before.astype(int)).max(axis=2) > 40).mean()
         assert changed > 0.05, f"only {changed:.2%} of {view} changed after turning it 20 degrees"

@@ -177,6 +177,8 @@ def test_threads_split_rows_without_changing_the_result(motorcycle, threads, rad
     ignore = np.zeros(valid.shape, bool)
     ignore[100:220, 300:500] = True
     serial = complete(sparse, left, config=CompletionConfig(threads=1, radius=radius), ignore_colour=ignore)
-    split = complete(sparse, left, config=CompletionConfig(threads=threads, radius=radius), ignore_colour=ignore)
+    split = complete(
+        sparse, left, config=CompletionConfig(threads=threads, radius=radius), ignore_colour=ignore
+    )
     assert sparse.size >= 60_000  # large enough that level 0 is split
     np.testing.assert_array_equal(serial, split)

@@ -18,6 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from test_depth_completion import _kitti_frame  # the same KITTI projection oracle as the CPU test
+from test_views import two_camera_scene  # the CPU test's scene
 
 from teleview.depth import CompletionConfig, complete
 from teleview.depth import gpu as dgpu
@@ -140,33 +142,6 @@ def test_guided_options_agree_with_cpu(motorcycle, config):
     assert rel_diff(sparse[s], b[s]).max() < 1e-6
 
 
-def _kitti_frame(root, fid):
-    cal = {}
-    for line in (root / "calib" / f"{fid}.txt").read_text().splitlines():
-        if ":" in line:
-            k, v = line.split(":", 1)
-            cal[k] = np.array(v.split(), float)
-    p2 = cal["P2"].reshape(3, 4)
-    r0 = np.eye(4)
-    r0[:3, :3] = cal["R0_rect"].reshape(3, 3)
-    tr = np.eye(4)
-    tr[:3] = cal["Tr_velo_to_cam"].reshape(3, 4)
-    img = cv2.cvtColor(cv2.imread(str(root / "image_2" / f"{fid}.png")), cv2.COLOR_BGR2RGB)
-    pts = np.fromfile(root / "velodyne" / f"{fid}.bin", np.float32).reshape(-1, 4)[:, :3]
-    x = np.c_[pts, np.ones(len(pts))] @ (p2 @ r0 @ tr).T
-    z = x[:, 2]
-    ok = z > 0.5
-    u = np.rint(x[ok, 0] / z[ok]).astype(int)
-    v = np.rint(x[ok, 1] / z[ok]).astype(int)
-    z = z[ok]
-    h, w = img.shape[:2]
-    inb = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    order = np.argsort(-z[inb])
-    depth = np.zeros((h, w), np.float32)
-    depth[v[inb][order], u[inb][order]] = z[inb][order]  # nearest point wins (written last)
-    return img, depth
-
-
 @pytest.mark.data
 @pytest.mark.parametrize("fid", ["000000", "000001"])
 def test_guided_beats_ipbasic_on_kitti_held_out_points(data_dir, fid):
@@ -284,31 +259,8 @@ def test_a_view_mostly_of_holes_is_filled_as_on_the_cpu(motorcycle_rig, width):
     assert psnr(a.image, b.image, np.ones(diff.shape, bool)) > 50  # measured 63 dB (740), 60 dB (741)
 
 
-def _two_camera_scene():
-    # two cameras looking at a red near square in front of a blue far wall (the scene of test_views.py)
-    h, w, f = 60, 80, 60.0
-    k = [[f, 0, 39.5], [0, f, 29.5], [0, 0, 1]]
-    cams = {
-        n: CameraModel(n, w, h, k, world_from_camera=as_transform(None, [x, 0, 0]))
-        for n, x in (("a", -0.1), ("b", 0.1))
-    }
-    rig = Rig("two", {n: CameraSpec(c) for n, c in cams.items()})
-    images, depths = {}, {}
-    for n, c in cams.items():
-        img = np.zeros((h, w, 3), np.uint8)
-        img[...] = (0, 0, 200)
-        d = np.full((h, w), 10.0, np.float32)
-        u0, u1 = (f * (-0.3 - c.centre_in_world[0]) / 2 + 39.5), (f * (0.3 - c.centre_in_world[0]) / 2 + 39.5)
-        cols = (np.arange(w) >= np.ceil(u0)) & (np.arange(w) <= np.floor(u1))
-        rows = np.abs(np.arange(h) - 29.5) <= f * 0.3 / 2
-        img[np.ix_(rows, cols)] = (200, 0, 0)
-        d[np.ix_(rows, cols)] = 2.0
-        images[n], depths[n] = img, d
-    return rig, images, depths, CameraModel("v", w, h, k)
-
-
 def test_the_nearer_surface_wins_and_cameras_blend():
-    rig, images, depths, virtual = _two_camera_scene()
+    rig, images, depths, virtual = two_camera_scene()
     res = vgpu.render(rig, images, depths, virtual, RenderConfig(fill_holes=False), xp=np)
     centre = res.image[25:35, 35:45]
     assert (centre[..., 0] > 150).all() and (centre[..., 2] < 50).all()  # the near square, not the wall
@@ -320,7 +272,7 @@ def test_the_nearer_surface_wins_and_cameras_blend():
 def test_magnified_splats_and_skip_masks_as_on_the_cpu():
     # a virtual camera at twice the resolution, moved towards the scene: splats of half-size 1-2 (equal depths
     # tie: the first source pixel wins on both paths); camera b's left half skipped
-    rig, images, depths, virtual = _two_camera_scene()
+    rig, images, depths, virtual = two_camera_scene()
     big = virtual.scaled(2.0).with_pose(as_transform(None, [0.05, 0.02, 0.8]))
     skip = {"b": np.zeros((60, 80), bool)}
     skip["b"][:, :40] = True

@@ -83,8 +83,9 @@ def test_rendering_the_source_camera_gives_its_image_back(motorcycle_rig):
     np.testing.assert_allclose(res.depth[res.covered], dense[res.covered], rtol=1e-4)
 
 
-def test_the_nearer_surface_wins_and_cameras_blend():
-    # two cameras looking at a red near square in front of a blue far wall, from a virtual camera between them
+def two_camera_scene():
+    """Two cameras looking at a red near square (2 m, x and y in [-0.3, 0.3]) in front of a blue far wall (10 m),
+    and a virtual camera between them: (rig, images, depths, virtual)."""
     h, w, f = 60, 80, 60.0
     k = [[f, 0, 39.5], [0, f, 29.5], [0, 0, 1]]
     cams = {
@@ -97,14 +98,18 @@ def test_the_nearer_surface_wins_and_cameras_blend():
         img = np.zeros((h, w, 3), np.uint8)
         img[...] = (0, 0, 200)
         d = np.full((h, w), 10.0, np.float32)
-        # the near square at 2 m, x in [-0.3, 0.3], y in [-0.3, 0.3] (world), seen by this camera at these pixels
+        # the near square as this camera sees it, from the pinhole projection of its corners
         u0, u1 = (f * (-0.3 - c.centre_in_world[0]) / 2 + 39.5), (f * (0.3 - c.centre_in_world[0]) / 2 + 39.5)
         cols = (np.arange(w) >= np.ceil(u0)) & (np.arange(w) <= np.floor(u1))
         rows = np.abs(np.arange(h) - 29.5) <= f * 0.3 / 2
         img[np.ix_(rows, cols)] = (200, 0, 0)
         d[np.ix_(rows, cols)] = 2.0
         images[n], depths[n] = img, d
-    virtual = CameraModel("v", w, h, k)
+    return rig, images, depths, CameraModel("v", w, h, k)
+
+
+def test_the_nearer_surface_wins_and_cameras_blend():
+    rig, images, depths, virtual = two_camera_scene()
     res = render(rig, images, depths, virtual, RenderConfig(fill_holes=False))
     centre = res.image[25:35, 35:45]
     assert (centre[..., 0] > 150).all() and (
