@@ -146,10 +146,12 @@ def relay_main(argv: list[str] | None = None) -> None:
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     rx.bind(("0.0.0.0", a.listen))
     rx.settimeout(0.002)
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rng = random.Random(a.seed)
     cfg = {"loss": 0.0, "delay_ms": 0.0, "jitter_ms": 0.0, "outage": False}
-    counts = {"forwarded": 0, "dropped_loss": 0, "dropped_outage": 0}
+    # what the receiver sends back (RTCP keyframe requests) goes to the sender unimpaired, from the same socket,
+    # like a NAT or a router: the receiver answers the address the video comes from
+    counts = {"forwarded": 0, "dropped_loss": 0, "dropped_outage": 0, "returned": 0}
+    sender = None
     held: list[tuple[float, int, bytes]] = []
     n = 0
     t_end = time.monotonic() + a.max_seconds
@@ -166,11 +168,16 @@ def relay_main(argv: list[str] | None = None) -> None:
             a.counts.write_text(json.dumps(counts))
             next_dump = now + 0.5
         try:
-            pkt = rx.recv(65536)
+            pkt, addr = rx.recvfrom(65536)
         except TimeoutError:
-            pkt = None
+            pkt = addr = None
         now = time.monotonic()
-        if pkt is not None:
+        if pkt is not None and addr[0] == host:
+            if sender is not None:
+                rx.sendto(pkt, sender)
+                counts["returned"] += 1
+        elif pkt is not None:
+            sender = addr
             if cfg["outage"]:
                 counts["dropped_outage"] += 1
             elif rng.random() < cfg["loss"]:
@@ -181,7 +188,7 @@ def relay_main(argv: list[str] | None = None) -> None:
                 heapq.heappush(held, (now + max(d, 0.0) / 1e3, n, pkt))
         while held and held[0][0] <= now:
             _, _, p = heapq.heappop(held)
-            tx.sendto(p, (host, int(port)))
+            rx.sendto(p, (host, int(port)))
             counts["forwarded"] += 1
     a.counts.write_text(json.dumps(counts))
 

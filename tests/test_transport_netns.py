@@ -154,6 +154,7 @@ def test_transport_netns_faults_loss_delay_outage(tmp_path):
         finally:
             sup.stop()
         frames, stats = read_log(log)
+        _, cam_stats = read_log(tmp_path / "logs" / "cam.jsonl")
         relay = json.loads(counts.read_text())
     # phase boundaries (s after t0): base 0-3, loss 3-6, ok 6-8.5, delay 8.5-11.5, ok 11.5-14, outage 14-16,
     # ok 16-19; "back to baseline within 2 s" looks at frames captured 2 s or more after a fault ends
@@ -164,6 +165,11 @@ def test_transport_netns_faults_loss_delay_outage(tmp_path):
     assert len(loss) >= 0.5 * 2 * 25, f"5 % loss: the stream keeps going ({len(loss)} frames in 2 s)"
     assert relay["dropped_loss"] > 0
     assert stats["c0"]["lost_packets"] > 0, "the loss is counted and reported"
+    # the display asks for keyframes on loss (RTCP PLI); the requests cross the router back to the camera, which
+    # forces keyframes (oracles: the relay's own count of what it returned, the camera's count of what it honoured)
+    assert stats["c0"]["keyframe_requests"]["sent"] > 0
+    assert relay["returned"] > 0
+    assert cam_stats["keyframe_requests"]["c0"]["honoured"] > 0, cam_stats.get("keyframe_requests")
     after_loss = window(frames, t0, 8.0, 8.5)
     assert after_loss and med(after_loss) <= b + 15, (
         f"after loss {med(after_loss):.1f} ms vs baseline {b:.1f}"
