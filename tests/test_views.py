@@ -237,3 +237,19 @@ def test_pipeline_novel_view_between_the_cameras(drift, sim_run):
     value = psnr(res.novel["between"], img, seen)
     print(f"novel view 'between': {value:.1f} dB over {seen.mean():.0%} of its pixels")
     assert value >= 28
+
+
+def test_occluder_refill_in_bands_of_pixels_is_the_serial_refill(drift):
+    """The refill from B split over threads must equal the one-thread refill pixel for pixel (the oracle)."""
+    from teleview.views import OccluderConfig
+
+    fa, fb = drift.camera_frame("cam_a", 0), drift.camera_frame("cam_b", 0)
+    ga, gb = drift.ground_truth("cam_a", fa.capture_ns), drift.ground_truth("cam_b", fb.capture_ns)
+    a, b = drift.rig.camera("cam_a"), drift.rig.camera("cam_b")
+    args = (fa.image, a, ga.depth_without_occluder, ga.occluder_mask, fb.image, b, gb.depth, gb.occluder_mask)
+    one = remove_occluder(*args, OccluderConfig(threads=1))
+    assert ga.occluder_mask.sum() > 20_000  # enough pixels that the refill is split
+    for threads in (2, 3):
+        split = remove_occluder(*args, OccluderConfig(threads=threads))
+        np.testing.assert_array_equal(split.image, one.image)
+        assert (split.n_refilled, split.n_unseen) == (one.n_refilled, one.n_unseen)

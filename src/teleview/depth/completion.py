@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 from numba import njit
 
+from .bands import run_in_bands
+
 __all__ = ["CompletionConfig", "complete", "METHODS"]
 
 METHODS = ("guided", "ipbasic")
@@ -335,29 +337,11 @@ def _pull_colour(wgt, col, coarse_col, coarse_ok):
 
 
 _SPLIT_MIN_PIXELS = 60_000  # levels smaller than this run in one thread (the hand-off would cost more)
-_POOL = None
-
-
-def _row_parts(h: int, w: int, threads: int) -> list[tuple[int, int]]:
-    parts = max(1, min(threads, h)) if h * w >= _SPLIT_MIN_PIXELS else 1
-    edges = [h * i // parts for i in range(parts + 1)]
-    return list(zip(edges[:-1], edges[1:], strict=True))
 
 
 def _by_rows(kernel, h: int, w: int, threads: int, *args) -> list:
-    """``kernel(*args, r_lo, r_hi)`` over bands of rows, in ``threads`` threads for a large level (the kernels
-    release the GIL and each writes only its own rows, so the result equals one serial call)."""
-    parts = _row_parts(h, w, threads)
-    if len(parts) == 1:
-        return [kernel(*args, 0, h)]
-    global _POOL
-    if _POOL is None or _POOL._max_workers < len(parts) - 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL = ThreadPoolExecutor(max(len(parts) - 1, 1), thread_name_prefix="teleview-complete")
-    futures = [_POOL.submit(kernel, *args, lo, hi) for lo, hi in parts[1:]]
-    first = kernel(*args, *parts[0])
-    return [first] + [f.result() for f in futures]
+    """``kernel(*args, r_lo, r_hi)`` over bands of rows, in ``threads`` threads for a large level."""
+    return run_in_bands(kernel, h, threads, h * w, _SPLIT_MIN_PIXELS, *args)
 
 
 def _guided(

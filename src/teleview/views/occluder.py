@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from numba import njit
 
+from teleview.depth.bands import run_in_bands
 from teleview.depth.projection import pixel_from_normalised
 from teleview.geometry import CameraModel, invert, transform_points
 from teleview.rig import Box
@@ -41,7 +42,8 @@ class OccluderConfig:
     in) or ``"points"`` (mask the footprints of those points); ``point_margin_m``: how far outside a box a lidar
     point still counts as the occluder's (range noise); ``close_px``: (columns, rows) half-size of the kernel that joins the occluder's projected points into a
     region (about the lidar's point spacing); ``margin_px`` extra dilation; ``feather_px`` seam width;
-    ``visibility_rel``: B sees a point when B's depth there is at least (1 - visibility_rel) times its depth."""
+    ``visibility_rel``: B sees a point when B's depth there is at least (1 - visibility_rel) times its depth;
+    ``threads``: the refill from B runs over this many bands of the pixels (the result does not depend on it)."""
 
     region: str = "box"
     min_points: int = 5
@@ -50,6 +52,7 @@ class OccluderConfig:
     margin_px: int = 3
     feather_px: int = 6
     visibility_rel: float = 0.05
+    threads: int = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,15 +175,18 @@ def _refill_from_b(
     image_b,
     seen,
     colours,
+    i_lo,
+    i_hi,
 ):
-    """Per A pixel: lift through A's depth behind the occluder, move into B, project (OpenCV pinhole distortion),
-    keep it where B sees that surface (B's depth not nearer, not B's occluder) and sample B's colour bilinearly."""
+    """Per A pixel (items i_lo..i_hi of rows/cols): lift through A's depth behind the occluder, move into B,
+    project (OpenCV pinhole distortion), keep it where B sees that surface (B's depth not nearer, not B's occluder)
+    and sample B's colour bilinearly."""
     dh, dw = depth_a.shape
     hb, wb = depth_b.shape
     sxa, sya = dw / w, dh / h
     sxb, syb = wb / wbc, hb / hbc
     hi, wi = image_b.shape[0], image_b.shape[1]
-    for i in range(rows.shape[0]):
+    for i in range(i_lo, i_hi):
         r = rows[i]
         c = cols[i]
         z = _bilinear2(depth_a, (c + 0.5) * sxa - 0.5, (r + 0.5) * sya - 0.5)
@@ -392,7 +398,12 @@ def remove_occluder(
         b_from_a = camera_b.camera_from_world @ camera_a.world_from_camera
         d12 = np.zeros(12)
         d12[: camera_b.dist.size] = camera_b.dist
-        _refill_from_b(
+        run_in_bands(
+            _refill_from_b,
+            rows.size,
+            config.threads,
+            rows.size,
+            20_000,
             rows,
             cols,
             h,
