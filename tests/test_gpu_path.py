@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 from test_depth_completion import _kitti_frame  # the same KITTI projection oracle as the CPU test
-from test_views import two_camera_scene  # the CPU test's scene
+from test_views import seen_by_some_camera, two_camera_scene  # the CPU test's scene and oracle
 
 from teleview.depth import CompletionConfig, complete
 from teleview.depth import gpu as dgpu
@@ -362,18 +362,7 @@ def test_sim_depths_and_novel_views_as_on_the_cpu(sim_run):
     # the PSNR pin of test_views.py over the pixels some camera sees (measured 35.8 dB at 1280x720)
     cam = pipe.novel_cameras["between"]
     img, depth = drift.render(cam, frames[cam_a].capture_ns, with_occluder=False)
-    v, u = np.nonzero(depth > 0)
-    pts = cam.unproject(np.column_stack([u, v]).astype(float), depth[v, u])
-    seen = np.zeros(depth.shape, bool)
-    for name in ("cam_a", "cam_b"):
-        c = drift.rig.camera(name)
-        gt = drift.ground_truth(name, frames[name].capture_ns)
-        uv, z = c.project(pts)
-        ok = c.in_image(uv) & (z > 0)
-        uu = np.clip(np.rint(uv[:, 0]), 0, c.width - 1).astype(int)
-        vv = np.clip(np.rint(uv[:, 1]), 0, c.height - 1).astype(int)
-        ok &= gt.depth_without_occluder[vv, uu] >= z * 0.98
-        seen[v[ok], u[ok]] = True
+    seen = seen_by_some_camera(drift, cam, depth, frames)
     assert seen.mean() > 0.5
     b = vgpu.render(pipe.rig, srcs, res.depths, cam, pipe.config.render, skip, xp=np)
     assert psnr(b.image, img, seen) >= 28

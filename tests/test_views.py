@@ -214,13 +214,9 @@ def test_pipeline_occluder_removal_on_the_sim(drift, sim_run):
     assert mask_iou > 0.85
 
 
-def test_pipeline_novel_view_between_the_cameras(drift, sim_run):
-    pipe, frames, res = sim_run
-    cam = pipe.novel_cameras["between"]
-    t = frames["cam_a"].capture_ns
-    img, depth = drift.render(cam, t, with_occluder=False)
-    assert img.shape[:2] == res.novel["between"].shape[:2]
-    # pixels some camera sees: the virtual pixel's true surface point is visible in cam_a or cam_b
+def seen_by_some_camera(drift, cam, depth, frames):
+    """Pixels of the virtual ``cam`` (its true ``depth``) whose surface point cam_a or cam_b sees in ``frames``
+    (the sim's exact depth without the occluder, 2 % tolerance)."""
     v, u = np.nonzero(depth > 0)
     pts = cam.unproject(np.column_stack([u, v]).astype(float), depth[v, u])
     seen = np.zeros(depth.shape, bool)
@@ -233,6 +229,16 @@ def test_pipeline_novel_view_between_the_cameras(drift, sim_run):
         vv = np.clip(np.rint(uv[:, 1]), 0, c.height - 1).astype(int)
         ok &= gt.depth_without_occluder[vv, uu] >= z * 0.98
         seen[v[ok], u[ok]] = True
+    return seen
+
+
+def test_pipeline_novel_view_between_the_cameras(drift, sim_run):
+    pipe, frames, res = sim_run
+    cam = pipe.novel_cameras["between"]
+    t = frames["cam_a"].capture_ns
+    img, depth = drift.render(cam, t, with_occluder=False)
+    assert img.shape[:2] == res.novel["between"].shape[:2]
+    seen = seen_by_some_camera(drift, cam, depth, frames)
     assert seen.mean() > 0.5
     value = psnr(res.novel["between"], img, seen)
     print(f"novel view 'between': {value:.1f} dB over {seen.mean():.0%} of its pixels")
