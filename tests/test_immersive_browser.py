@@ -52,6 +52,21 @@ def _centroid(mask: np.ndarray) -> np.ndarray:
     return np.array([u.mean(), v.mean()])
 
 
+def expected_a1_pixels(app, h: int, hw: int):
+    """Where the A1 ring must be in each eye of a side-by-side preview (each eye ``hw`` x ``h`` px): the active
+    target's ring point projected by that eye's overhead camera. (viewpoint, point, focal px, {eye: (x, y)})."""
+    task = app.server.task
+    vp = task.viewpoints["overhead"]
+    point = task.targets[task.run.active] + [0, 0, 0.3 + 0.12]
+    vfov = app.server._hello()["task"]["viewpoints"]["overhead"]["vfov_deg"]
+    f = (h / 2) / math.tan(math.radians(vfov) / 2)
+    expected = {}
+    for eye, cam in (("left", vp.left), ("right", vp.right)):
+        x, y, z = transform_points(cam.camera_from_world, point[None])[0]
+        expected[eye] = np.array([hw / 2 + f * x / z - 0.5, h / 2 + f * y / z - 0.5])
+    return vp, point, f, expected
+
+
 def test_preview_stereo_disparity_at_the_anchor_ar_modes_and_viewpoints(artifacts_dir):
     with RunningImmersive(width=320, height=180, rate_hz=15) as app, browser_page(VIEWPORT) as page:
         page.goto(app.url)
@@ -69,15 +84,7 @@ def test_preview_stereo_disparity_at_the_anchor_ar_modes_and_viewpoints(artifact
         h, w = a1.shape[:2]
         hw = w // 2
         # A1: each eye's ring lies where the target's 3D point projects in that eye; they differ by f B / Z
-        task = app.server.task
-        vp = task.viewpoints["overhead"]
-        point = task.targets[task.run.active] + [0, 0, 0.3 + 0.12]
-        vfov = app.server._hello()["task"]["viewpoints"]["overhead"]["vfov_deg"]
-        f = (h / 2) / math.tan(math.radians(vfov) / 2)
-        expected = {}
-        for eye, cam in (("left", vp.left), ("right", vp.right)):
-            x, y, z = transform_points(cam.camera_from_world, point[None])[0]
-            expected[eye] = np.array([hw / 2 + f * x / z - 0.5, h / 2 + f * y / z - 0.5])
+        vp, point, f, expected = expected_a1_pixels(app, h, hw)
         mask = _magenta(a1)
         assert mask[:, :hw].sum() > 30 and mask[:, hw : 2 * hw].sum() > 30, "A1 ring not drawn in both eyes"
         got_l = _centroid(mask[:, :hw])

@@ -34,7 +34,7 @@ import time
 import numpy as np
 import pytest
 from firefox_harness import FIREFOX, MISSING, firefox_page
-from test_immersive_browser import VIEWPORT, RunningImmersive, _centroid, _magenta
+from test_immersive_browser import VIEWPORT, RunningImmersive, _centroid, _magenta, expected_a1_pixels
 
 from teleview.console.immersive_app import THREE_MODULE
 
@@ -147,19 +147,14 @@ def test_firefox_webgl_preview_a1_in_each_eye_where_the_target_projects(firefox,
         assert img.std() > 20, "preview blank"
         h, w = img.shape[:2]
         hw = w // 2
-        task = app.server.task
-        vp = task.viewpoints["overhead"]
-        point = task.targets[task.run.active] + [0, 0, 0.3 + 0.12]
-        vfov = app.server._hello()["task"]["viewpoints"]["overhead"]["vfov_deg"]
-        f = (h / 2) / math.tan(math.radians(vfov) / 2)
+        vp, point, f, expected = expected_a1_pixels(app, h, hw)
         mask = _magenta(img)
         got = {}
-        for eye, cam, x0 in (("left", vp.left, 0), ("right", vp.right, hw)):
-            x, y, z = cam.camera_from_world[:3, :3] @ point + cam.camera_from_world[:3, 3]
-            expected = np.array([hw / 2 + f * x / z - 0.5, h / 2 + f * y / z - 0.5])
+        for eye, x0 in (("left", 0), ("right", hw)):
             assert mask[:, x0 : x0 + hw].sum() > 30, f"A1 ring not drawn in the {eye} eye"
             got[eye] = _centroid(mask[:, x0 : x0 + hw])
-            np.testing.assert_allclose(got[eye], expected, atol=1.5)
+            np.testing.assert_allclose(got[eye], expected[eye], atol=1.5)
+        z = vp.right.camera_from_world[2, :3] @ point + vp.right.camera_from_world[2, 3]
         assert got["left"][0] - got["right"][0] == pytest.approx(f * vp.baseline_m / z, abs=1.0)
 
 
