@@ -62,6 +62,7 @@ def main(argv=None) -> None:
     from teleview.views import PipelineConfig, ViewPipeline, tune_allocator
     from teleview.views import gpu as vgpu
     from teleview.views._grids import resize_to
+    from teleview.views.evaluate import sim_stream
 
     on_gpu = dgpu.available()
     xp = dgpu.array_module()
@@ -86,14 +87,7 @@ def main(argv=None) -> None:
     tune_allocator()
     load_before = os.getloadavg()
     drift = MineDrift(SimConfig(seed=0).with_camera_size(args.width, args.height))
-    inputs, nxt = [], 0
-    for seq in track(range(args.warmup + args.frames), description="sim frames"):
-        fr = {n: drift.camera_frame(n, seq) for n in drift.rig.cameras}
-        scan, t = None, max(f.capture_ns for f in fr.values())
-        while drift.scan_time_ns(nxt + 1) <= t:
-            nxt += 1
-            scan = drift.lidar_scan(nxt - 1)
-        inputs.append((fr, scan))
+    inputs = sim_stream(drift, args.warmup + args.frames, lambda r: track(r, description="sim frames"))
     cfg = PipelineConfig(depth_scale=args.depth_scale, novel_scale=args.novel_scale)
     pipe = ViewPipeline(drift.rig, cfg)
     cam_a = pipe.camera_a

@@ -304,6 +304,24 @@ def warp_motorcycle() -> dict:
     }
 
 
+def sim_stream(drift, frames: int, progress=None) -> list:
+    """The first ``frames`` camera frames of ``drift`` (25 fps) as a live pipeline gets them: per frame
+    ``({camera: Frame}, Scan or None)``, a scan delivered with the first frame after it is complete (10 Hz).
+    ``progress(iterable)`` may wrap the frame range (a progress bar)."""
+    out = []
+    next_scan = 0
+    seqs = range(frames) if progress is None else progress(range(frames))
+    for seq in seqs:
+        fr = {n: drift.camera_frame(n, seq) for n in drift.rig.cameras}
+        scan = None
+        t = max(f.capture_ns for f in fr.values())
+        while drift.scan_time_ns(next_scan + 1) <= t:
+            next_scan += 1
+            scan = drift.lidar_scan(next_scan - 1)
+        out.append((fr, scan))
+    return out
+
+
 def pipeline_speed(
     width: int = 1280, height: int = 720, frames: int = 50, methods=("guided", "ipbasic"), progress=None
 ) -> dict:
@@ -315,16 +333,7 @@ def pipeline_speed(
     from teleview.sim import MineDrift, SimConfig
 
     drift = MineDrift(SimConfig(seed=0).with_camera_size(width, height))
-    inputs = []
-    next_scan = 0
-    for seq in range(frames):
-        fr = {n: drift.camera_frame(n, seq) for n in drift.rig.cameras}
-        scan = None
-        t = max(f.capture_ns for f in fr.values())
-        while drift.scan_time_ns(next_scan + 1) <= t:  # a scan is delivered once it is complete
-            next_scan += 1
-            scan = drift.lidar_scan(next_scan - 1)
-        inputs.append((fr, scan))
+    inputs = sim_stream(drift, frames)
     from .pipeline import tune_allocator
 
     out: dict = {
