@@ -7,6 +7,9 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.teleview-installed
 NODE_STAMP := node_modules/.teleview-installed
+# teleview's own GStreamer elements (the C RTP gate in front of every receiver's jitter buffer)
+NATIVE_DIR := src/teleview/transport/native
+NATIVE_PLUGIN := $(NATIVE_DIR)/libgsttvrtpguard.so
 DEMO_ARGS ?=
 PYTEST_ARGS ?=
 
@@ -15,10 +18,10 @@ APT_PACKAGES := \
 	gstreamer1.0-tools gstreamer1.0-plugins-base gstreamer1.0-plugins-good gstreamer1.0-plugins-bad \
 	gstreamer1.0-plugins-ugly gstreamer1.0-libav gstreamer1.0-nice \
 	gir1.2-gstreamer-1.0 gir1.2-gst-plugins-base-1.0 gir1.2-gst-plugins-bad-1.0 \
-	libgirepository1.0-dev libcairo2-dev \
+	libgirepository1.0-dev libcairo2-dev libgstreamer1.0-dev libgstreamer-plugins-base1.0-dev \
 	chromium firefox-esr xvfb iproute2 openssl
 
-.PHONY: all setup apt venv node test demo bench lint clean
+.PHONY: all setup apt venv node native test demo bench lint clean
 
 all: test
 
@@ -49,7 +52,13 @@ $(NODE_STAMP): package.json
 node: apt
 	@if [ -f package.json ]; then $(MAKE) --no-print-directory $(NODE_STAMP); fi
 
-setup: apt venv node
+$(NATIVE_PLUGIN): $(NATIVE_DIR)/tvrtpguard.c
+	gcc -O2 -Wall -Wextra -Wno-unused-parameter -Werror -shared -fPIC -o $@ $< \
+		$$(pkg-config --cflags --libs gstreamer-1.0 gstreamer-base-1.0 gstreamer-net-1.0 gio-2.0)
+
+native: apt $(NATIVE_PLUGIN)
+
+setup: apt venv node native
 
 test: setup
 	$(VENV)/bin/pytest $(PYTEST_ARGS)
@@ -65,4 +74,4 @@ lint: setup
 	$(VENV)/bin/lint-imports
 
 clean:
-	rm -rf $(VENV) node_modules .pytest_cache
+	rm -rf $(VENV) node_modules .pytest_cache $(NATIVE_PLUGIN)

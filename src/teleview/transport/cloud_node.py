@@ -124,7 +124,7 @@ class CloudNode:
                     tq = pipeline.get_by_name(f"tq{i}")
                     if tq is not None:
                         tq.connect("overrun", lambda _q, c=cam: self._overrun(c))
-                self._guards[cam] = RtpGuard(pipeline.get_by_name("jb").get_static_pad("sink"))
+                self._guards[cam] = RtpGuard.on(pipeline)
                 if route.input.protocol == "udp":
                     self._keyframes[cam] = KeyframeRequester(
                         pipeline.get_by_name("depay"), self._guards[cam], f"{self.name}-{cam}"

@@ -109,7 +109,7 @@ class DisplaySource(Source):
             )
 
     def _setup(self, pipeline, cam: str) -> None:
-        self._guards[cam] = RtpGuard(pipeline.get_by_name("jb").get_static_pad("sink"))
+        self._guards[cam] = RtpGuard.on(pipeline)
         if self.inputs[cam].protocol == "udp":  # loss -> RTCP PLI back to the sender (SRT retransmits itself)
             self._keyframes[cam] = KeyframeRequester(
                 pipeline.get_by_name("depay"), self._guards[cam], f"display-{cam}"

@@ -2,14 +2,20 @@
 
 ``init()`` loads Gst, GstRtp, GstApp and GstVideo once and returns the ``Gst`` module. Tracers (the latency tracer
 of :mod:`teleview.transport.latency`) must be set in the environment before the first ``init()`` of a process.
+teleview's own elements (``native/``, built by ``make native``: the RTP gate ``tvrtpguard``) are put on
+``GST_PLUGIN_PATH`` first, so this process and the GStreamer tools it starts find them.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+from pathlib import Path
 
-__all__ = ["init", "element_available", "missing_elements", "TransportError"]
+__all__ = ["init", "element_available", "missing_elements", "TransportError", "NATIVE_DIR"]
+
+#: where ``make native`` builds teleview's GStreamer plugins
+NATIVE_DIR = Path(__file__).with_name("native")
 
 _lock = threading.Lock()
 _gst = None
@@ -36,6 +42,7 @@ def init(tracer_log: str | os.PathLike | None = None):
             os.environ["GST_DEBUG_NO_COLOR"] = "1"
         _pin_unwinder()
         _preload_freetype_users()
+        _add_native_plugins()
         import gi
 
         gi.require_version("Gst", "1.0")
@@ -47,6 +54,14 @@ def init(tracer_log: str | os.PathLike | None = None):
         Gst.init(None)
         _gst = Gst
         return Gst
+
+
+def _add_native_plugins() -> None:
+    if not any(NATIVE_DIR.glob("libgst*.so")):
+        return
+    paths = [p for p in os.environ.get("GST_PLUGIN_PATH", "").split(os.pathsep) if p]
+    if str(NATIVE_DIR) not in paths:
+        os.environ["GST_PLUGIN_PATH"] = os.pathsep.join([str(NATIVE_DIR), *paths])
 
 
 def _pin_unwinder() -> None:

@@ -4,6 +4,12 @@ current sender passes; everything else is dropped and counted by reason.
 Why: GStreamer's rtpjitterbuffer resets itself when the SSRC changes, so stray or forged packets with a valid-looking
 header and a random SSRC would reset it again and again and stall a live stream. The gate locks onto one SSRC and
 follows a new one only when the current sender has been silent for ``switch_after_s`` (a sender that restarted).
+
+Two implementations of one rule set: :meth:`RtpGuard.check`, here in Python, and the C element ``tvrtpguard``
+(native/tvrtpguard.c, built by ``make native``), which receivers put in front of their jitter buffer when it is
+built. :meth:`RtpGuard.on` reads the element's counts when the pipeline has one, else gates from a pad probe.
+The C gate exists for latency: a Python probe takes the GIL for every packet, and a 720p keyframe's ~130 packets
+queued behind the node's other Python threads (11 ms in transit instead of 4 ms).
 """
 
 from __future__ import annotations
@@ -19,12 +25,25 @@ __all__ = ["RtpGuard"]
 _MIN = 12
 
 
+#: the reasons a packet is dropped, then the count of accepted sender changes: the keys of ``RtpGuard.counts``
+REASONS = ("not_rtp", "truncated", "payload_type", "foreign_ssrc")
+
+
 class RtpGuard:
     """Install on a source pad carrying RTP packets; ``counts`` by reason: 'not_rtp', 'truncated',
     'payload_type', 'foreign_ssrc'; 'ssrc_changes' counts accepted sender changes.
 
     ``sender``: the (host, port) the current SSRC's packets come from (read from udpsrc's address meta when the
     gate locks onto it; None for SRT), where keyframe requests go (:mod:`.keyframes`)."""
+
+    @classmethod
+    def on(cls, pipeline, payload_type: int = 96, switch_after_s: float = 0.5):
+        """The gate of a receiving pipeline: its ``tvrtpguard`` named 'guard' if it has one (:class:`NativeRtpGuard`),
+        else a Python probe on the sink pad of its jitter buffer 'jb'."""
+        element = pipeline.get_by_name("guard")
+        if element is not None:
+            return NativeRtpGuard(element, payload_type, switch_after_s)
+        return cls(pipeline.get_by_name("jb").get_static_pad("sink"), payload_type, switch_after_s)
 
     def __init__(self, pad, payload_type: int = 96, switch_after_s: float = 0.5):
         Gst = init()
@@ -34,7 +53,7 @@ class RtpGuard:
         #: time.monotonic_ns() when the gate locked onto the current sender
         self.locked_ns: int | None = None
         self._last_ns = 0
-        self.counts = {"not_rtp": 0, "truncated": 0, "payload_type": 0, "foreign_ssrc": 0, "ssrc_changes": 0}
+        self.counts = dict.fromkeys((*REASONS, "ssrc_changes"), 0)
         self._lock = threading.Lock()
         self._ok = Gst.PadProbeReturn.OK
         self._drop = Gst.PadProbeReturn.DROP
@@ -79,6 +98,49 @@ class RtpGuard:
             self.ssrc = ssrc
         self._last_ns = now
         return None
+
+
+class NativeRtpGuard:
+    """The C gate ``tvrtpguard`` in a pipeline, read like :class:`RtpGuard` (``counts``, ``dropped``, ``ssrc``,
+    ``sender``, ``locked_ns``); ``passed`` counts the packets let through."""
+
+    def __init__(self, element, payload_type: int = 96, switch_after_s: float = 0.5):
+        self.element = element
+        element.set_property("pt", int(payload_type))
+        element.set_property("switch-after", int(switch_after_s * 1e9))
+
+    def _stats(self):
+        return self.element.get_property("stats")
+
+    @property
+    def counts(self) -> dict[str, int]:
+        st = self._stats()
+        return {k: int(st.get_value(k)) for k in (*REASONS, "ssrc_changes")}
+
+    @property
+    def dropped(self) -> int:
+        st = self._stats()
+        return sum(int(st.get_value(k)) for k in REASONS)
+
+    @property
+    def passed(self) -> int:
+        return int(self._stats().get_value("passed"))
+
+    @property
+    def ssrc(self) -> int | None:
+        st = self._stats()
+        return int(st.get_value("ssrc")) if st.get_value("locked") else None
+
+    @property
+    def locked_ns(self) -> int | None:
+        st = self._stats()
+        return int(st.get_value("locked_ns")) if st.get_value("locked") else None
+
+    @property
+    def sender(self) -> tuple[str, int] | None:
+        st = self._stats()
+        host = st.get_value("sender_host") if st.has_field("sender_host") else None
+        return (host, int(st.get_value("sender_port"))) if host else None
 
 
 def _source_address(buf) -> tuple[str, int] | None:

@@ -207,9 +207,16 @@ def sender_desc(
     )
 
 
-def receiver_src_desc(link: Link, name: str = "rx", *, parse: bool = True) -> str:
+def receiver_src_desc(link: Link, name: str = "rx", *, parse: bool = True, guard: bool | None = None) -> str:
     """Network in, depayloaded H.264 out (``depay``, then ``parse`` unless ``parse=False``); the jitter buffer
-    ``jb`` counts lost packets."""
+    ``jb`` counts lost packets.
+
+    ``guard``: put teleview's C RTP gate ``tvrtpguard`` (named ``guard``) in front of the jitter buffer; None: when
+    it is built (``make native``). Without it :class:`.guard.RtpGuard` gates the packets from a Python pad probe."""
+    if guard is None:
+        from .gst import element_available
+
+        guard = element_available("tvrtpguard")
     if link.protocol == "udp":
         src = f'udpsrc name={name} port={link.port} buffer-size=4194304 caps="{RTP_CAPS}"'
     elif link.protocol == "srt":
@@ -221,8 +228,9 @@ def receiver_src_desc(link: Link, name: str = "rx", *, parse: bool = True) -> st
     else:
         raise ValueError(f"unknown protocol {link.protocol!r}; expected 'udp' or 'srt'")
     jb_ms = link.latency_ms if link.protocol == "udp" else 0
+    gate = " ! tvrtpguard name=guard pt=96" if guard else ""
     return (
-        f"{src} ! rtpjitterbuffer name=jb latency={jb_ms} drop-on-latency=false do-lost=true "
+        f"{src}{gate} ! rtpjitterbuffer name=jb latency={jb_ms} drop-on-latency=false do-lost=true "
         # request-keyframe: on a gap in sequence numbers the depayloader asks upstream for a keyframe (an upstream
         # GstForceKeyUnit event, turned into RTCP PLI by .keyframes.KeyframeRequester)
         "max-dropout-time=2000 ! rtph264depay name=depay request-keyframe=true "
