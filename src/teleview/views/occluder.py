@@ -232,9 +232,9 @@ def _refill_from_b(
 
 
 @njit(cache=True, nogil=True)
-def _patch_for_fill(patch, known, rr, cc, seen, colours):
-    """Write B's refill into the fill patch and mark those pixels known (in place)."""
-    for i in range(rr.shape[0]):
+def _patch_for_fill(patch, known, rr, cc, seen, colours, i_lo, i_hi):
+    """Write B's refill into the fill patch and mark those pixels known (in place), items i_lo..i_hi."""
+    for i in range(i_lo, i_hi):
         if seen[i]:
             for k in range(3):
                 patch[rr[i], cc[i], k] = np.uint8(min(255.0, max(0.0, colours[i, k] + 0.5)))
@@ -242,8 +242,9 @@ def _patch_for_fill(patch, known, rr, cc, seen, colours):
 
 
 @njit(cache=True, nogil=True)
-def _composite(result, r0, c0, rr, cc, in_mask, seen, colours, filled, has_filled, dist, ramp):
-    for i in range(rr.shape[0]):
+def _composite(result, r0, c0, rr, cc, in_mask, seen, colours, filled, has_filled, dist, ramp, i_lo, i_hi):
+    """Blend the refill into ``result`` (in place) at items i_lo..i_hi of the mask and its seam ring."""
+    for i in range(i_lo, i_hi):
         if in_mask[i]:
             a = 1.0
         elif seen[i]:
@@ -435,7 +436,9 @@ def remove_occluder(
         # what B does not see: push-pull from the surroundings (A outside the mask, B's refill inside)
         patch = full[r0:r1, c0:c1].copy()
         known = g["outside"].copy()
-        _patch_for_fill(patch, known, rr, cc, seen, colours)
+        run_in_bands(
+            _patch_for_fill, rr.size, config.threads, rr.size, 50_000, patch, known, rr, cc, seen, colours
+        )
         ph, pw = known.shape
         if ph * pw > 150_000:
             # a large region: fill at half resolution (the fill is smooth anyway), keep only fully known cells
@@ -447,7 +450,25 @@ def remove_occluder(
             filled = fill_holes(patch, known)
     # the refill's weight is 1 on the mask and falls to 0 over feather_px outside it, so no pixel of the
     # occluder's own edge in A survives; seam pixels B does not see keep A
-    _composite(result, r0, c0, rr, cc, in_mask, seen, colours, filled, n_unseen > 0, g["dist"], float(fp + 1))
+    run_in_bands(
+        _composite,
+        rr.size,
+        config.threads,
+        rr.size,
+        50_000,
+        result,
+        r0,
+        c0,
+        rr,
+        cc,
+        in_mask,
+        seen,
+        colours,
+        filled,
+        n_unseen > 0,
+        g["dist"],
+        float(fp + 1),
+    )
     return OccluderResult(result, mask, n_seen_in_mask, n_unseen)
 
 
@@ -457,10 +478,18 @@ _GEOMETRY: dict[tuple, tuple[np.ndarray, np.ndarray, dict]] = {}
 def _mask_geometry(mask_a: np.ndarray, h: int, w: int, fp: int) -> dict:
     """What :func:`remove_occluder` derives from the mask alone (it changes once per scan, not per frame):
     the full-size mask, the pixels of the mask and its seam ring, their bounding box and the seam distance.
-    Cached per mask object and checked against a copy of its contents, so a mask edited in place is recomputed."""
+    Cached per mask object and checked against a copy of its contents, so a mask edited in place is recomputed;
+    a read-only mask (the view pipeline's, kept for a scan) cannot be edited, so its identity is enough."""
     key = (id(mask_a), h, w, fp)
     hit = _GEOMETRY.get(key)
-    if hit is not None and hit[0] is mask_a and np.array_equal(hit[1], mask_a):
+    if (
+        hit is not None
+        and hit[0] is mask_a
+        and (
+            (isinstance(mask_a, np.ndarray) and not mask_a.flags.writeable and mask_a.base is None)
+            or np.array_equal(hit[1], mask_a)
+        )
+    ):
         return hit[2]
     mask = np.asarray(mask_a, bool)
     if mask.shape != (h, w):

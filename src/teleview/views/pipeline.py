@@ -73,6 +73,10 @@ class PipelineConfig:
     ``threads``: the cameras' completions and the novel views each run in this many threads (1 = one after
     another, each completion then splitting its large levels over ``completion_config.threads``). The output does
     not depend on it.
+    ``depth_per_frame``: False (default): each camera's depth is completed once per scan, guided by the camera's
+    frame that the scan arrived with, and kept until the next scan (the sparse depth changes only with the scan,
+    and the guide image closest to the scan's time is the one whose edges agree with its points); True: completed
+    again for every frame, guided by that frame.
     ``backend``: ``"cpu"`` (numba/OpenCV), ``"gpu"`` (completion and novel views through CuPy,
     :mod:`teleview.depth.gpu` and :mod:`teleview.views.gpu`; refused when CuPy or a CUDA device is missing) or
     ``"auto"`` (the GPU when one is present, else the CPU).
@@ -91,6 +95,7 @@ class PipelineConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     max_scan_age_ms: float = 250.0
     threads: int = 2
+    depth_per_frame: bool = False
     backend: str = "auto"
 
 
@@ -232,6 +237,8 @@ class ViewPipeline:
         self._plane: GroundPlane | None = None
         self._work: dict | None = None
         self._work_key: tuple | None = None
+        #: camera -> (the scan work's key it was completed for, dense depth)
+        self._dense: dict[str, tuple[tuple, np.ndarray]] = {}
         self._pool = None
         self.frames_processed = 0
         self.errors: dict[str, int] = {}
@@ -256,6 +263,7 @@ class ViewPipeline:
         self._scan = None
         self._work = None
         self._work_key = None
+        self._dense = {}
 
     def warm_up(self) -> None:
         """Run every stage once on synthetic data of the real sizes, so no frame of the stream waits for numba."""
@@ -284,6 +292,7 @@ class ViewPipeline:
             scan = Scan(pts, self.lidar.name, k, k, beam=bb.ravel(), column=cc.ravel())
             self.process(frames, scan)
         self.filter, self._scan, self.frames_processed = state
+        self._work, self._work_key, self._dense = None, None, {}
 
     # -- the loop ---------------------------------------------------------------------------------------------
     def _stage(self, name, flags, fn, *args, **kwargs):
@@ -338,6 +347,11 @@ class ViewPipeline:
             ignore_colour=ignore if cfg.completion == "guided" else None,
         )
         return small, dense
+
+    def _small(self, name: str, img: np.ndarray) -> np.ndarray:
+        """The frame at depth resolution (the novel views' source image)."""
+        dcam = self._depth_cams[name]
+        return resize_to(img, dcam.height, dcam.width)
 
     def _scan_work(self, cur: Scan | None, stage_ms: dict[str, float]) -> dict:
         """Everything that depends on the scan only (not on the frames): done once per scan and kept.
@@ -465,6 +479,10 @@ class ViewPipeline:
                 boxes=rig.occluders,
             )
             stage_ms["occluder"] += _ms(t0)
+            if mask_a is not None:
+                mask_a.setflags(
+                    write=False
+                )  # kept for the scan: read-only, so its geometry is cached by identity
         self._plane = plane
         self._work = {
             "counts": counts,
@@ -503,7 +521,7 @@ class ViewPipeline:
                 )
                 if res is not None:
                     augmented = res.image
-                    counts["occluder_pixels"] = int(res.mask.sum())
+                    counts["occluder_pixels"] = res.n_refilled + res.n_unseen
                     counts["occluder_refilled"] = res.n_refilled
                     counts["occluder_unseen"] = res.n_unseen
                 if not have_b:
@@ -574,22 +592,35 @@ class ViewPipeline:
         flags.extend(work["flags"])
         masks_small: dict[str, np.ndarray] = work["masks_small"]
 
-        # 4. per camera: complete the (cached) sparse depth, guided by this frame's image (cameras in parallel
-        # threads: the numba kernels and OpenCV release the GIL)
+        # 4. per camera: complete the (cached) sparse depth, guided by this frame's image, once per scan unless
+        # depth_per_frame (cameras in parallel threads: the numba kernels and OpenCV release the GIL)
         depths: dict[str, np.ndarray] = {}
         smalls: dict[str, np.ndarray] = {}  # frames at depth resolution, shared with the novel views
         t0 = time.perf_counter()
         jobs = {}
+        key = self._work_key
         for name, img in images.items():
             sparse = work["sparse"].get(name)
             if sparse is None:
                 continue
+            kept = self._dense.get(name)
+            if not cfg.depth_per_frame and kept is not None and kept[0] == key:
+                depths[name] = kept[1]
+                jobs[name] = (self._small, (name, img))
+                continue
             ignore = masks_small.get(name) if name == self.camera_a else None
             jobs[name] = (self._complete_one, (name, img, sparse, ignore, cfg.threads > 1))
         for name, res in self._stage_many("complete", flags, jobs).items():
-            smalls[name], dense = res
-            if dense is not None:
-                depths[name] = dense
+            if isinstance(res, tuple):
+                smalls[name], dense = res
+                if dense is not None:
+                    depths[name] = dense
+                    self._dense[name] = (key, dense)
+            else:
+                smalls[name] = res
+        for name in list(self._dense):
+            if name not in work["sparse"]:
+                del self._dense[name]
         stage_ms["complete"] += _ms(t0)
 
         # 5. occluder removal in camera A
