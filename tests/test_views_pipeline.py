@@ -248,3 +248,35 @@ def test_gpu_backend_routes_completion_and_views_through_the_gpu_path(drift, pip
         # 1-2 levels, 0.007 % by more: OpenCV's fixed-point INTER_LINEAR upsampling against the array code's
         assert np.mean(diff > 2) < 0.001
     np.testing.assert_array_equal(a.augmented, b.augmented)
+
+
+def test_depth_is_completed_once_per_scan_unless_asked_per_frame(drift):
+    """Default: the dense depth is completed when a scan arrives, guided by that frame, and kept until the next
+    scan; with depth_per_frame it is completed again, guided by each frame. Oracle: depth.complete called on the
+    same sparse depth with the frame the scan arrived with (the guide), at the depth resolution."""
+    from teleview.depth import complete
+    from teleview.views._grids import resize_to
+
+    per_scan = ViewPipeline(drift.rig, PipelineConfig(threads=1))
+    per_frame = ViewPipeline(drift.rig, PipelineConfig(threads=1, depth_per_frame=True))
+    f0, f5 = _frames(drift, 0), _frames(drift, 5)  # 0.2 s apart: the person has moved
+    scan = drift.lidar_scan(0)
+    first = per_scan.process(f0, scan)
+    later = per_scan.process(f5, None)
+    assert later.depths["cam_b"] is first.depths["cam_b"]  # kept, not recomputed
+    assert later.stage_ms["complete"] < first.stage_ms["complete"]
+    # ... but the novel views use the new frame's colours
+    assert not np.array_equal(later.novel["between"], first.novel["between"])
+    sparse = per_scan._work["sparse"]["cam_b"]
+    dcam = per_scan._depth_cams["cam_b"]
+    guide0 = resize_to(f0["cam_b"].image, dcam.height, dcam.width)
+    np.testing.assert_array_equal(later.depths["cam_b"], complete(sparse, guide0, method="guided"))
+    # per frame: guided by frame 5, which differs from frame 0 where the person moved
+    per_frame.process(f0, scan)
+    pf = per_frame.process(f5, None)
+    guide5 = resize_to(f5["cam_b"].image, dcam.height, dcam.width)
+    np.testing.assert_array_equal(pf.depths["cam_b"], complete(sparse, guide5, method="guided"))
+    assert not np.array_equal(pf.depths["cam_b"], later.depths["cam_b"])
+    # a new scan is completed again
+    nxt = per_scan.process(f5, drift.lidar_scan(1))
+    assert nxt.depths["cam_b"] is not first.depths["cam_b"]
