@@ -163,3 +163,57 @@ def test_sim_moving_objects_get_no_extra_error(sim):
     # measured: raw 0.023 m, filtered 0.025 m mean; the noise itself is about 0.02 m
     assert e_out.mean() <= e_raw.mean() + 0.005
     assert np.percentile(e_out, 95) <= np.percentile(e_raw, 95) + 0.01
+
+
+def _same_filtered(a, b):
+    """Two FilteredScans are identical: every point, time, intensity, index, flag and count."""
+    for name in ("points", "time_ns", "intensity", "beam", "column"):
+        np.testing.assert_array_equal(getattr(a.scan, name), getattr(b.scan, name), err_msg=name)
+    np.testing.assert_array_equal(a.filled, b.filled)
+    assert (a.n_invalid, a.n_unindexed, a.n_reset, a.n_filled) == (
+        b.n_invalid,
+        b.n_unindexed,
+        b.n_reset,
+        b.n_filled,
+    )
+
+
+def test_fused_kernel_is_the_numpy_reference(rng):
+    """TemporalFilter.update (one numba pass) against update_reference (the NumPy form, the first
+    implementation): bit-identical output and state over whole scans with drop-outs, motion, NaN and inf points,
+    points without indices, and packets of columns."""
+    fast, ref = TemporalFilter(B, C), TemporalFilter(B, C)
+    truth = rng.uniform(2, 30, (B, C))
+    bb, cc = np.mgrid[0:B, 0:C]
+    for k in range(30):
+        ranges = truth + rng.normal(0, 0.03, (B, C))
+        ranges[:, (k * 4) % C : (k * 4) % C + 6] -= 1.5  # something moving through the columns
+        keep = rng.random((B, C)) > 0.15
+        pts = (_dirs() * ranges[..., None])[keep].astype(np.float32)
+        beam, col = bb[keep].copy(), cc[keep].copy()
+        pts[rng.random(len(pts)) < 0.02] = np.nan
+        pts[rng.random(len(pts)) < 0.01, 1] = np.inf
+        beam[rng.random(len(beam)) < 0.02] = B + 3  # not indexable: passed through
+        intensity = rng.random(len(pts)).astype(np.float32)
+        t = k * 100_000_000 + rng.integers(0, 100_000_000, len(pts))
+        if k % 3 == 2:  # this scan arrives as four packets of columns
+            for q in range(4):
+                sel = (col >= q * C // 4) & (col < (q + 1) * C // 4)
+                s = Scan(
+                    pts[sel],
+                    "lidar",
+                    k * 100_000_000,
+                    k,
+                    intensity=intensity[sel],
+                    time_ns=t[sel],
+                    beam=beam[sel],
+                    column=col[sel],
+                )
+                _same_filtered(fast.update(s), ref.update_reference(s))
+        else:
+            s = Scan(pts, "lidar", k * 100_000_000, k, intensity=intensity, time_ns=t, beam=beam, column=col)
+            _same_filtered(fast.update(s), ref.update_reference(s))
+    for name in ("_est", "_count", "_last_seen", "_trend", "_dir", "_time", "_capture", "_intensity"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
+    empty = Scan(np.zeros((0, 3), np.float32), "lidar", 31 * 100_000_000, 31)
+    _same_filtered(fast.update(empty), ref.update_reference(empty))

@@ -201,6 +201,150 @@ def _update(
     return resets
 
 
+@njit(cache=True, nogil=True)
+def _filter_scan(
+    points,
+    beam,
+    col,
+    time_ns,
+    intensity,
+    capture_ns,
+    est,
+    count,
+    last_seen,
+    trend,
+    dirs,
+    times,
+    captures,
+    intens,
+    scan_idx,
+    jump,
+    gate,
+    trend_scans,
+    max_count,
+    hold,
+    min_fill,
+    packet_limit,
+):
+    """One scan (or packet) through the filter in one pass, state updated in place: the same arithmetic, order and
+    output as :meth:`TemporalFilter.update_reference` (its NumPy form, the oracle of the tests).
+
+    Returns (points (M, 3) float32, time_ns, intensity, beam, column, number of filled points at the end,
+    invalid, unindexed, resets). The state arrays are (columns, beams)."""
+    n = points.shape[0]
+    nc, nb = est.shape
+    rng = np.empty(n)
+    kind = np.zeros(n, np.int8)  # 0 invalid, 1 indexed, 2 good but not indexed (passed through)
+    n_idx = 0
+    n_pass = 0
+    for i in range(n):
+        x = np.float64(points[i, 0])
+        y = np.float64(points[i, 1])
+        z = np.float64(points[i, 2])
+        r = np.sqrt(x * x + y * y + z * z)
+        rng[i] = r
+        if np.isfinite(r) and r > 1e-6:
+            if beam[i] >= 0 and beam[i] < nb and col[i] >= 0 and col[i] < nc:
+                kind[i] = 1
+                n_idx += 1
+            else:
+                kind[i] = 2
+                n_pass += 1
+    ii = np.empty(n_idx, np.int64)
+    bb = np.empty(n_idx, np.int64)
+    cc = np.empty(n_idx, np.int64)
+    rr = np.empty(n_idx)
+    j = 0
+    for i in range(n):
+        if kind[i] == 1:
+            ii[j] = i
+            bb[j] = beam[i]
+            cc[j] = col[i]
+            rr[j] = rng[i]
+            j += 1
+    out_rng = np.zeros(n_idx)
+    seen_now = np.zeros((nc, nb), np.bool_)
+    resets = _update(  # (beam, column) arguments swapped for the (columns, beams) arrays
+        cc,
+        bb,
+        rr,
+        est,
+        count,
+        last_seen,
+        trend,
+        scan_idx,
+        jump,
+        gate,
+        trend_scans,
+        max_count,
+        hold,
+        out_rng,
+        seen_now,
+    )
+    for j in range(n_idx):
+        i = ii[j]
+        b = bb[j]
+        c = cc[j]
+        for k in range(3):
+            dirs[c, b, k] = np.float32(np.float64(points[i, k]) / rr[j])
+        times[c, b] = time_ns[i]
+        captures[c, b] = capture_ns
+        intens[c, b] = intensity[i]
+    # drop-outs: rays seen recently (and, for a packet of columns, inside its columns) but not now
+    cols = np.ones(nc, np.bool_)
+    if n > 0 and n < packet_limit:
+        cols[:] = False
+        for i in range(n):
+            if col[i] >= 0 and col[i] < nc:
+                cols[col[i]] = True
+    n_fill = 0
+    cand = np.zeros((nb, nc), np.bool_)
+    for c in range(nc):
+        if not cols[c]:
+            continue
+        for b in range(nb):
+            age = scan_idx - last_seen[c, b]
+            if not seen_now[c, b] and age >= 1 and age <= hold and count[c, b] >= min_fill:
+                cand[b, c] = True
+                n_fill += 1
+    m = n_idx + n_pass + n_fill
+    pts = np.empty((m, 3), np.float32)
+    t_out = np.empty(m, np.int64)
+    i_out = np.empty(m, np.float32)
+    b_out = np.empty(m, np.int16)
+    c_out = np.empty(m, np.int16)
+    for j in range(n_idx):
+        i = ii[j]
+        for k in range(3):
+            pts[j, k] = np.float32((np.float64(points[i, k]) / rr[j]) * out_rng[j])
+        t_out[j] = time_ns[i]
+        i_out[j] = intensity[i]
+        b_out[j] = beam[i]
+        c_out[j] = col[i]
+    j = n_idx
+    for i in range(n):
+        if kind[i] == 2:
+            for k in range(3):
+                pts[j, k] = points[i, k]
+            t_out[j] = time_ns[i]
+            i_out[j] = intensity[i]
+            b_out[j] = beam[i]
+            c_out[j] = col[i]
+            j += 1
+    for b in range(nb):  # filled rays in (beam, column) order, as np.nonzero gives them
+        for c in range(nc):
+            if cand[b, c]:
+                for k in range(3):
+                    pts[j, k] = np.float32(dirs[c, b, k] * est[c, b])
+                t_out[j] = times[c, b] + (capture_ns - captures[c, b])
+                i_out[j] = intens[c, b]
+                b_out[j] = b
+                c_out[j] = c
+                j += 1
+    n_invalid = n - n_idx - n_pass
+    return pts, t_out, i_out, b_out, c_out, n_fill, n_invalid, n_pass, resets
+
+
 class TemporalFilter:
     """Stateful per-ray filter for one lidar with ``beams`` x ``columns`` rays. Feed scans in time order."""
 
@@ -225,28 +369,73 @@ class TemporalFilter:
         return cls(spec.beams or 64, spec.columns or 1024, config, spec.vertical_fov_deg)
 
     def reset(self) -> None:
-        shape = (self.beams, self.columns)
-        self._est = np.zeros(shape, np.float64)
-        self._count = np.zeros(shape, np.int32)
-        self._last_seen = np.full(shape, -(10**6), np.int64)
-        self._trend = np.zeros(shape, np.int32)
-        self._dir = np.zeros(shape + (3,), np.float32)
-        self._time = np.zeros(shape, np.int64)
-        self._capture = np.zeros(shape, np.int64)
-        self._intensity = np.zeros(shape, np.float32)
+        # per-ray state stored column-major, (columns, beams): a spinning lidar delivers a column of beams at a
+        # time, so the rays of consecutive points are neighbours in memory; the (beams, columns) views below are
+        # what the NumPy reference indexes
+        shape = (self.columns, self.beams)
+        cb = self._cb = {
+            "est": np.zeros(shape, np.float64),
+            "count": np.zeros(shape, np.int32),
+            "last_seen": np.full(shape, -(10**6), np.int64),
+            "trend": np.zeros(shape, np.int32),
+            "dir": np.zeros(shape + (3,), np.float32),
+            "time": np.zeros(shape, np.int64),
+            "capture": np.zeros(shape, np.int64),
+            "intensity": np.zeros(shape, np.float32),
+        }
+        self._est, self._count, self._last_seen = cb["est"].T, cb["count"].T, cb["last_seen"].T
+        self._trend, self._time, self._capture = cb["trend"].T, cb["time"].T, cb["capture"].T
+        self._intensity, self._dir = cb["intensity"].T, cb["dir"].transpose(1, 0, 2)
         self._scan_idx = 0
         self._last_seq: int | None = None
+
+    def _next_index(self, scan: Scan) -> int:
+        if scan.seq != self._last_seq:  # packets of one scan share its seq and its scan index
+            self._scan_idx += 1
+            self._last_seq = scan.seq
+        return self._scan_idx
 
     def update(self, scan: Scan) -> FilteredScan:
         """Filter one scan, or one packet of columns of a scan (packets of one scan share its ``seq``).
 
-        Never raises on bad points: they are counted.
+        Never raises on bad points: they are counted. One numba pass (:func:`_filter_scan`); the same result as
+        :meth:`update_reference`.
         """
         cfg = self.config
-        if scan.seq != self._last_seq:  # packets of one scan share its seq and its scan index
-            self._scan_idx += 1
-            self._last_seq = scan.seq
-        k = self._scan_idx
+        k = self._next_index(scan)
+        beam, col = ray_indices(scan, self.beams, self.columns, self.vertical_fov_deg)
+        # a packet of columns (fewer points than half the rays) only fills drop-outs inside its own columns
+        packet_limit = self.beams * self.columns // 2 if scan.column is not None else 0
+        pts, t, inten, b, c, n_fill, n_invalid, n_unindexed, resets = _filter_scan(
+            np.ascontiguousarray(scan.points, dtype=np.float32),
+            np.ascontiguousarray(beam, dtype=np.int32),
+            np.ascontiguousarray(col, dtype=np.int32),
+            np.ascontiguousarray(scan.time_ns, dtype=np.int64),
+            np.ascontiguousarray(scan.intensity, dtype=np.float32),
+            np.int64(scan.capture_ns),
+            *(
+                self._cb[k]
+                for k in ("est", "count", "last_seen", "trend", "dir", "time", "capture", "intensity")
+            ),
+            k,
+            cfg.jump_m,
+            cfg.gate_m,
+            cfg.trend_scans,
+            cfg.max_count,
+            cfg.hold_scans,
+            cfg.min_count_to_fill,
+            packet_limit,
+        )
+        filled = np.zeros(pts.shape[0], bool)
+        filled[pts.shape[0] - n_fill :] = True
+        out = Scan(pts, scan.lidar, scan.capture_ns, scan.seq, intensity=inten, time_ns=t, beam=b, column=c)
+        return FilteredScan(out, filled, int(n_invalid), int(n_unindexed), int(resets), int(n_fill))
+
+    def update_reference(self, scan: Scan) -> FilteredScan:
+        """:meth:`update` written in NumPy around the per-ray kernel: the oracle the fused kernel is tested
+        against (and the first implementation, several times slower)."""
+        cfg = self.config
+        k = self._next_index(scan)
         pts = scan.points.astype(np.float64)
         rng = np.linalg.norm(pts, axis=1) if len(scan) else np.zeros(0)
         good = np.isfinite(rng) & (rng > 1e-6)
