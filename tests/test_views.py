@@ -259,3 +259,38 @@ def test_occluder_refill_in_bands_of_pixels_is_the_serial_refill(drift):
         split = remove_occluder(*args, OccluderConfig(threads=threads))
         np.testing.assert_array_equal(split.image, one.image)
         assert (split.n_refilled, split.n_unseen) == (one.n_refilled, one.n_unseen)
+
+
+@pytest.mark.parametrize("fp", [0, 6])
+def test_occluder_mask_geometry_is_the_whole_image_computation(fp):
+    """The refill's pixels (mask plus seam ring) are found inside the mask's grown bounding box; oracle: the same
+    dilation and np.nonzero over the whole image, for a mask with parts touching three image borders."""
+    import cv2
+
+    from teleview.views.occluder import _GEOMETRY, _mask_geometry
+
+    rng = np.random.default_rng(3)
+    h, w = 240, 320
+    mask = np.zeros((h, w), bool)
+    mask[60:200, 90:250] = rng.random((140, 160)) > 0.4
+    mask[0:20, w - 30 : w] = True
+    mask[h - 2 : h, 0:4] = True
+    _GEOMETRY.clear()
+    g = _mask_geometry(mask, h, w, fp)
+    work = mask
+    if fp:
+        ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * fp + 1,) * 2)
+        work = cv2.dilate(mask.view(np.uint8), ker).view(bool)
+    rows, cols = np.nonzero(work)
+    np.testing.assert_array_equal(g["rows"], rows)
+    np.testing.assert_array_equal(g["cols"], cols)
+    np.testing.assert_array_equal(g["in_mask"], mask[rows, cols])
+    r0, r1, c0, c1 = g["bbox"]
+    assert (r0, r1, c0, c1) == (
+        max(0, rows.min() - 2),
+        min(h, rows.max() + 3),
+        max(0, cols.min() - 2),
+        min(w, cols.max() + 3),
+    )
+    np.testing.assert_array_equal(g["rr"], rows - r0)
+    assert g["n_mask"] == mask.sum()

@@ -475,6 +475,34 @@ def remove_occluder(
 _GEOMETRY: dict[tuple, tuple[np.ndarray, np.ndarray, dict]] = {}
 
 
+@njit(cache=True, nogil=True)
+def _pixels_of(work, mask, y0, x0):
+    """The set pixels of ``work`` (a window of the image at row y0, column x0) in row-major order, as np.nonzero
+    gives them: (rows, cols) int64 in the image, whether each is in ``mask`` (the full image), and their bounding
+    rows and columns (first, last)."""
+    hw, ww = work.shape
+    n = 0
+    for r in range(hw):
+        for c in range(ww):
+            if work[r, c]:
+                n += 1
+    rows = np.empty(n, np.int64)
+    cols = np.empty(n, np.int64)
+    inside = np.empty(n, np.bool_)
+    cmin, cmax = ww, -1
+    i = 0
+    for r in range(hw):
+        for c in range(ww):
+            if work[r, c]:
+                rows[i] = r + y0
+                cols[i] = c + x0
+                inside[i] = mask[r + y0, c + x0]
+                cmin = min(cmin, c)
+                cmax = max(cmax, c)
+                i += 1
+    return rows, cols, inside, (rows[0], rows[n - 1], cmin + x0, cmax + x0)
+
+
 def _mask_geometry(mask_a: np.ndarray, h: int, w: int, fp: int) -> dict:
     """What :func:`remove_occluder` derives from the mask alone (it changes once per scan, not per frame):
     the full-size mask, the pixels of the mask and its seam ring, their bounding box and the seam distance.
@@ -496,25 +524,28 @@ def _mask_geometry(mask_a: np.ndarray, h: int, w: int, fp: int) -> dict:
         mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
     g: dict = {"mask": mask, "feather_px": fp, "n_mask": int(np.count_nonzero(mask))}
     if g["n_mask"]:
-        # the refill covers the mask and a seam ring outside it, where it is blended into A
-        work = mask
+        # the refill covers the mask and a seam ring outside it, where it is blended into A; everything below
+        # happens inside the mask's bounding box grown by the seam (the same pixels, in the same order)
+        bx, by, bw, bh = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))
+        y0, y1 = max(0, by - fp), min(h, by + bh + fp)
+        x0, x1 = max(0, bx - fp), min(w, bx + bw + fp)
+        work = np.ascontiguousarray(mask[y0:y1, x0:x1])
         if fp:
             work = cv2.dilate(
-                np.ascontiguousarray(mask).view(np.uint8),
-                cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * fp + 1,) * 2),
+                work.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * fp + 1,) * 2)
             ).view(bool)
-        rows, cols = np.nonzero(work)
+        rows, cols, in_mask, (wr0, wr1, wc0, wc1) = _pixels_of(work, np.ascontiguousarray(mask), y0, x0)
         pad = 2
-        r0, r1 = max(0, int(rows.min()) - pad), min(h, int(rows.max()) + pad + 1)
-        c0, c1 = max(0, int(cols.min()) - pad), min(w, int(cols.max()) + pad + 1)
+        r0, r1 = max(0, wr0 - pad), min(h, wr1 + pad + 1)
+        c0, c1 = max(0, wc0 - pad), min(w, wc1 + pad + 1)
         sub = mask[r0:r1, c0:c1]
         g.update(
-            rows=rows.astype(np.int64),
-            cols=cols.astype(np.int64),
-            in_mask=np.ascontiguousarray(mask[rows, cols]),
+            rows=rows,
+            cols=cols,
+            in_mask=in_mask,
             bbox=(r0, r1, c0, c1),
-            rr=(rows - r0).astype(np.int64),
-            cc=(cols - c0).astype(np.int64),
+            rr=rows - r0,
+            cc=cols - c0,
             outside=np.ascontiguousarray(~sub),
             dist=(
                 cv2.distanceTransform((~sub).view(np.uint8), cv2.DIST_L2, 3)
