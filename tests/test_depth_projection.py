@@ -209,6 +209,61 @@ def test_ground_plane_recovered_and_seeds_lie_on_it(rng):
     np.testing.assert_allclose(pts @ np.asarray(plane.normal) + plane.offset, 0, atol=2e-3)
 
 
+@pytest.mark.parametrize("stride", [(1, 1), (3, 2)])
+def test_seeds_below_the_lidar_are_the_column_by_column_kernel(rng, stride):
+    """seed_ground's row-major fast path (agree_rel = 0) against the column-by-column kernel it replaced (the
+    oracle: ground._seed, still used when agree_rel > 0), on a sparse image whose lowest lidar row varies."""
+    from teleview.depth import ground
+    from teleview.geometry import look_at
+
+    h, w = 90, 160
+    cam = CameraModel("c", w, h, [[80.0, 0, 79.5], [0, 80.0, 44.5], [0, 0, 1]]).with_pose(
+        look_at([0, 0, 2.0], [10, 0, 0.5])
+    )
+    v, u = np.mgrid[0:h, 0:w]
+    grid = cam.undistort_normalised(cam.normalised_from_pixels(np.column_stack([u.ravel(), v.ravel()])))
+    grid = np.ascontiguousarray(grid.reshape(h, w, 2), dtype=np.float32)
+    sparse = np.zeros((h, w), np.float32)
+    for c in range(0, w, 2):  # lidar rows down to a column-dependent depth, a few gaps
+        last = int(20 + 25 * (1 + np.sin(c / 9)))
+        rows = np.arange(5, last, 4)
+        sparse[rows, c] = rng.uniform(3, 20, rows.size).astype(np.float32) * (rng.random(rows.size) > 0.1)
+    plane = ground.GroundPlane((0.0, 0.0, 1.0), 0.0, 1000, 0.01)
+    n_cam = cam.world_from_camera[:3, :3].T @ np.asarray(plane.normal)
+    d_cam = float(np.asarray(plane.normal) @ cam.world_from_camera[:3, 3] + plane.offset)
+    want = sparse.copy()
+    n_want = ground._seed(want, grid, n_cam, d_cam, stride[0], stride[1], 2, 60.0, 0.0)
+    got = sparse.copy()
+    n_got = seed_ground(got, cam, grid, plane, stride_px=stride)
+    assert n_got == n_want > 100
+    np.testing.assert_array_equal(got, want)
+
+
+def test_ground_plane_fit_is_the_trimmed_least_squares_of_numpy(rng):
+    """The numba normal-equation fit against the same trimming schedule written with np.linalg.lstsq (SVD): the
+    plane and its inlier count agree, on a tilted floor with a wall and clutter reaching down to it."""
+    n = 6000
+    xy = rng.uniform([-10, -6], [40, 6], (n, 2))
+    floor = np.column_stack([xy, 0.03 * xy[:, 0] - 0.02 * xy[:, 1] - 1.8 + rng.normal(0, 0.02, n)])
+    wall = np.column_stack([rng.uniform(-10, 40, n), np.full(n, 6.0), rng.uniform(-1.9, 3, n)])
+    clutter = np.column_stack([rng.uniform(-10, 40, (500, 2)), rng.uniform(-1.9, -1.5, 500)])
+    pts = np.concatenate([floor, wall, clutter])
+    plane = fit_ground_plane(pts)
+    # the oracle: fit_ground_plane's schedule with lstsq
+    z0 = np.percentile(pts[:, 2], 2.0)
+    base = pts[pts[:, 2] < z0 + 0.25]
+    cand = base
+    for thr in np.geomspace(0.25, 0.04, 5):
+        coef = np.linalg.lstsq(np.column_stack([cand[:, :2], np.ones(len(cand))]), cand[:, 2], rcond=None)[0]
+        res = base[:, 2] - np.column_stack([base[:, :2], np.ones(len(base))]) @ coef
+        cand = base[np.abs(res) < thr]
+    coef = np.linalg.lstsq(np.column_stack([cand[:, :2], np.ones(len(cand))]), cand[:, 2], rcond=None)[0]
+    nrm = np.array([-coef[0], -coef[1], 1.0])
+    np.testing.assert_allclose(plane.normal, nrm / np.linalg.norm(nrm), atol=1e-10)
+    assert plane.offset == pytest.approx(-coef[2] / np.linalg.norm(nrm), abs=1e-9)
+    assert plane.inliers == len(cand)
+
+
 def test_no_ground_plane_from_a_slope_or_nothing(rng):
     assert fit_ground_plane(np.zeros((0, 3))) is None
     assert fit_ground_plane(np.full((500, 3), np.nan)) is None
@@ -237,6 +292,59 @@ def test_points_behind_a_box_are_removed():
     assert res.removed[29, 40] and not res.removed[30, 40] and not res.removed[29, 10]
     assert (res.n_removed, res.n_kept) == (1, 2)
     assert remove_behind_boxes(np.zeros((60, 80), np.float32), cam, {"b": box}).n_removed == 0
+
+
+def _behind_boxes_numpy(d, camera, boxes, min_gap_m=0.1):
+    """The first (vectorised NumPy) form of remove_behind_boxes: the oracle of its numba kernel."""
+    valid = d > 0
+    removed = np.zeros(d.shape, bool)
+    rows, cols = np.nonzero(valid)
+    z = d[rows, cols].astype(np.float64)
+    xy = camera.undistort_normalised(
+        camera.normalised_from_pixels(np.column_stack([cols, rows]).astype(float))
+    )
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    hit_depth = np.full(len(z), np.inf)
+    for box in boxes:
+        box_from_cam = np.linalg.inv(box.rig_from_box) @ camera.world_from_camera
+        o = box_from_cam[:3, 3]
+        dirs = rays @ box_from_cam[:3, :3].T
+        half = np.asarray(box.size_m) / 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (-half - o) / dirs
+            t2 = (half - o) / dirs
+        t_near = np.nanmax(np.minimum(t1, t2), axis=1)
+        t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+        hit = (t_near <= t_far) & (t_far > 0)
+        hit_depth = np.where(hit, np.minimum(hit_depth, np.maximum(t_near, 0.0)), hit_depth)
+    behind = z > hit_depth + min_gap_m
+    removed[rows[behind], cols[behind]] = True
+    return removed
+
+
+def test_behind_boxes_kernel_is_the_vectorised_slab_test(rng):
+    """remove_behind_boxes (numba, per pixel) against the NumPy slab test it replaced: the same points removed,
+    for two rotated boxes seen by a distorted camera, one box straddling the camera's image plane."""
+    from teleview.depth import remove_behind_boxes
+    from teleview.geometry import rotation_from_rvec
+    from teleview.rig import Box
+
+    cam = CameraModel(
+        "c", 160, 120, [[110.0, 0, 79.5], [0, 110.0, 59.5], [0, 0, 1]], dist=[-0.2, 0.05, 0.001, -0.001, 0.0]
+    )
+    boxes = [
+        Box("near", as_transform(rotation_from_rvec([0.2, -0.4, 0.1]), [0.4, 0.2, 4.0]), (1.2, 0.8, 2.0)),
+        Box(
+            "straddle", as_transform(rotation_from_rvec([0.0, 0.3, 0.0]), [-1.0, -0.5, 0.2]), (1.0, 1.0, 1.5)
+        ),
+    ]
+    d = np.where(rng.random((120, 160)) < 0.3, rng.uniform(0.5, 12, (120, 160)), 0).astype(np.float32)
+    res = remove_behind_boxes(d, cam, boxes)
+    want = _behind_boxes_numpy(d, cam, boxes)
+    assert 200 < want.sum() < (d > 0).sum()
+    np.testing.assert_array_equal(res.removed, want)
+    np.testing.assert_array_equal(res.depth, np.where(want, 0, d))
+    assert (res.n_removed, res.n_kept) == (want.sum(), (d > 0).sum() - want.sum())
 
 
 def test_pierce_through_on_the_sim():

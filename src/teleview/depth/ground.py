@@ -50,27 +50,75 @@ def fit_ground_plane(
     base = p[p[:, 2] < z0 + band_m]
     if base.shape[0] < min_inliers:
         return None
-    cand = base
-    coef = None
-    for thr in np.geomspace(band_m, inlier_m, 5):
-        a = np.column_stack([cand[:, 0], cand[:, 1], np.ones(cand.shape[0])])
-        coef, *_ = np.linalg.lstsq(a, cand[:, 2], rcond=None)
-        res = base[:, 2] - np.column_stack([base[:, 0], base[:, 1], np.ones(base.shape[0])]) @ coef
-        keep = np.abs(res) < thr
-        if keep.sum() < min_inliers:
-            return None
-        cand = base[keep]
-    a = np.column_stack([cand[:, 0], cand[:, 1], np.ones(cand.shape[0])])
-    coef, *_ = np.linalg.lstsq(a, cand[:, 2], rcond=None)
+    coef, inliers, rms = _fit_trimmed(
+        np.ascontiguousarray(base), np.geomspace(band_m, inlier_m, 5), min_inliers
+    )
+    if inliers < min_inliers:
+        return None
     n = np.array([-coef[0], -coef[1], 1.0])
     norm = float(np.linalg.norm(n))
     n /= norm
     if np.degrees(np.arccos(min(1.0, n[2]))) > max_tilt_deg:
         return None
-    rms = float(np.sqrt(np.mean((cand[:, 2] - a @ coef) ** 2)))
     return GroundPlane(
-        (float(n[0]), float(n[1]), float(n[2])), float(-coef[2] / norm), int(cand.shape[0]), rms
+        (float(n[0]), float(n[1]), float(n[2])), float(-coef[2] / norm), int(inliers), float(rms)
     )
+
+
+@njit(cache=True, nogil=True)
+def _fit_plane(p, keep):
+    """Least squares z = a x + b y + c over the kept points, by the normal equations (x, y in metres of a rig:
+    well conditioned), centred on their mean for accuracy."""
+    n = 0
+    mx = my = mz = 0.0
+    for i in range(p.shape[0]):
+        if keep[i]:
+            n += 1
+            mx += p[i, 0]
+            my += p[i, 1]
+            mz += p[i, 2]
+    mx, my, mz = mx / n, my / n, mz / n
+    sxx = sxy = syy = sxz = syz = 0.0
+    for i in range(p.shape[0]):
+        if keep[i]:
+            x, y, z = p[i, 0] - mx, p[i, 1] - my, p[i, 2] - mz
+            sxx += x * x
+            sxy += x * y
+            syy += y * y
+            sxz += x * z
+            syz += y * z
+    det = sxx * syy - sxy * sxy
+    coef = np.zeros(3)
+    if det > 0:
+        coef[0] = (sxz * syy - syz * sxy) / det
+        coef[1] = (syz * sxx - sxz * sxy) / det
+    coef[2] = mz - coef[0] * mx - coef[1] * my
+    return coef
+
+
+@njit(cache=True, nogil=True)
+def _fit_trimmed(base, thresholds, min_inliers):
+    """Fit to all of ``base``, then refit on the points within each threshold of the previous fit in turn.
+    Returns (coef (a, b, c), inliers of the last fit (0 when too few: stop), rms of their residuals in metres)."""
+    m = base.shape[0]
+    keep = np.ones(m, np.bool_)
+    coef = _fit_plane(base, keep)
+    for thr in thresholds:
+        k = 0
+        for i in range(m):
+            keep[i] = abs(base[i, 2] - (coef[0] * base[i, 0] + coef[1] * base[i, 1] + coef[2])) < thr
+            k += keep[i]
+        if k < min_inliers:
+            return coef, 0, 0.0
+        coef = _fit_plane(base, keep)
+    k = 0
+    ss = 0.0
+    for i in range(m):
+        if keep[i]:
+            r = base[i, 2] - (coef[0] * base[i, 0] + coef[1] * base[i, 1] + coef[2])
+            ss += r * r
+            k += 1
+    return coef, k, np.sqrt(ss / k)
 
 
 @njit(cache=True)
@@ -130,6 +178,35 @@ def _seed(sparse, grid, n_cam, d_cam, stride_r, stride_c, margin, max_depth, agr
     return added
 
 
+@njit(cache=True, nogil=True)
+def _seed_below(sparse, grid, n_cam, d_cam, stride_r, stride_c, margin, max_depth):
+    """:func:`_seed` with ``agree_rel`` = 0 (seeds only below each column's lowest lidar sample, nothing between
+    samples), in row-major passes: the same seeds, written in a different order."""
+    h, w = sparse.shape
+    lowest = np.full(w, -1, np.int64)
+    for r in range(h):
+        for c in range(w):
+            if sparse[r, c] > 0:
+                lowest[c] = r
+    start = np.empty(w, np.int64)
+    for c in range(0, w, stride_c):
+        low = -1
+        for cc in range(max(0, c - stride_c), min(w, c + stride_c + 1)):
+            low = max(low, lowest[cc])
+        start[c] = low + margin if low >= 0 else 0
+    added = 0
+    for r in range(h):
+        for c in range(0, w, stride_c):
+            s = start[c]
+            if r < s or (r - s) % stride_r != 0 or sparse[r, c] > 0:
+                continue
+            z = _plane_depth(grid, r, c, n_cam, d_cam, max_depth)
+            if z > 0:
+                sparse[r, c] = z
+                added += 1
+    return added
+
+
 def seed_ground(
     sparse: np.ndarray,
     camera: CameraModel,
@@ -153,6 +230,19 @@ def seed_ground(
     d_cam = float(n @ rig_from_cam[:3, 3] + plane.offset)
     if d_cam <= 0:  # camera below the ground plane: nothing sensible to seed
         return 0
+    if agree_rel <= 0:
+        return int(
+            _seed_below(
+                sparse,
+                grid,
+                n_cam.astype(np.float64),
+                d_cam,
+                int(stride_px[0]),
+                int(stride_px[1]),
+                int(margin_px),
+                float(max_depth_m),
+            )
+        )
     return int(
         _seed(
             sparse,

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from teleview.geometry import CameraModel
 
@@ -72,25 +73,56 @@ def window_for(
 def remove_pierce_through(depth: np.ndarray, config: PierceConfig = PierceConfig()) -> PierceResult:
     """Remove pierce-through points from a sparse (H, W) float32 depth image (metres, 0 = none)."""
     d = np.ascontiguousarray(depth, dtype=np.float32)
-    valid = d > 0
-    n = int(valid.sum())
+    src = np.empty_like(d)
+    n = _far_where_empty(d, src)
     if n == 0:
         return PierceResult(d.copy(), np.zeros(d.shape, bool), 0, 0)
-    src = np.where(valid, d, _FAR)
     w, h = int(config.half_width_px), int(config.half_height_px)
     kernel = np.ones((h + 1, w + 1), np.uint8)
-    gap = np.maximum(np.float32(config.min_gap_m), np.float32(config.rel_gap) * d)
-    thresh = d - gap
     # anchor (ax, ay): the erosion at x covers src[x - ax .. x - ax + w], so anchor (w, h) is the top-left quadrant
-    near = {}
-    for name, anchor in (("tl", (w, h)), ("br", (0, 0)), ("tr", (0, h)), ("bl", (w, 0))):
-        q = cv2.erode(src, kernel, anchor=anchor, borderType=cv2.BORDER_CONSTANT, borderValue=float(_FAR))
-        near[name] = q < thresh
-    removed = valid & ((near["tl"] & near["br"]) | (near["tr"] & near["bl"]))
-    out = d.copy()
-    out[removed] = 0
-    k = int(removed.sum())
-    return PierceResult(out, removed, k, n - k)
+    q = [
+        cv2.erode(src, kernel, anchor=anchor, borderType=cv2.BORDER_CONSTANT, borderValue=float(_FAR))
+        for anchor in ((w, h), (0, 0), (0, h), (w, 0))
+    ]
+    out = np.empty_like(d)
+    removed = np.empty(d.shape, np.bool_)
+    k = _pierce_through(d, *q, np.float32(config.min_gap_m), np.float32(config.rel_gap), out, removed)
+    return PierceResult(out, removed, int(k), n - int(k))
+
+
+@njit(cache=True, nogil=True)
+def _far_where_empty(d, src):
+    """src = d where there is a point, far elsewhere; returns the number of points."""
+    n = 0
+    for r in range(d.shape[0]):
+        for c in range(d.shape[1]):
+            if d[r, c] > 0:
+                src[r, c] = d[r, c]
+                n += 1
+            else:
+                src[r, c] = _FAR
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _pierce_through(d, tl, br, tr, bl, min_gap, rel_gap, out, removed):
+    """A point is removed when nearer points (by the gap) lie in two opposite quadrants; ``out`` is ``d``
+    without them. float32 arithmetic, as the NumPy form it replaced. Returns the number removed."""
+    k = 0
+    for r in range(d.shape[0]):
+        for c in range(d.shape[1]):
+            z = d[r, c]
+            gone = False
+            if z > 0:
+                thresh = z - max(min_gap, rel_gap * z)
+                gone = (tl[r, c] < thresh and br[r, c] < thresh) or (tr[r, c] < thresh and bl[r, c] < thresh)
+            removed[r, c] = gone
+            if gone:
+                out[r, c] = 0
+                k += 1
+            else:
+                out[r, c] = z
+    return k
 
 
 def remove_behind_boxes(
@@ -104,33 +136,83 @@ def remove_behind_boxes(
     camera ray through its pixel enters a box more than ``min_gap_m`` nearer than the point (depth along z).
     """
     d = np.ascontiguousarray(depth, dtype=np.float32)
-    valid = d > 0
-    n = int(valid.sum())
-    removed = np.zeros(d.shape, bool)
-    if n == 0 or not boxes:
-        return PierceResult(d.copy(), removed, 0, n)
-    rows, cols = np.nonzero(valid)
-    z = d[rows, cols].astype(np.float64)
+    bl = list(boxes.values() if hasattr(boxes, "values") else boxes) if boxes else []
+    if not bl:
+        n = int(np.count_nonzero(d > 0))
+        return PierceResult(d.copy(), np.zeros(d.shape, bool), 0, n)
+    box_from_cam = np.array([np.linalg.inv(b.rig_from_box) @ camera.world_from_camera for b in bl])
+    half = np.array([np.asarray(b.size_m, dtype=np.float64) / 2 for b in bl])
+    out = np.empty_like(d)
+    removed = np.empty(d.shape, np.bool_)
+    n, k = _behind_boxes(d, _rays(camera, *d.shape), box_from_cam, half, float(min_gap_m), out, removed)
+    return PierceResult(out, removed, int(k), int(n - k))
+
+
+_RAYS: dict[tuple, tuple[CameraModel, np.ndarray]] = {}
+
+
+def _rays(camera: CameraModel, h: int, w: int) -> np.ndarray:
+    """(h, w, 2) float64 undistorted normalised coordinates of every pixel (cached per camera object)."""
+    key = (id(camera), h, w)
+    hit = _RAYS.get(key)
+    if hit is not None and hit[0] is camera:
+        return hit[1]
+    v, u = np.mgrid[0:h, 0:w]
     xy = camera.undistort_normalised(
-        camera.normalised_from_pixels(np.column_stack([cols, rows]).astype(float))
+        camera.normalised_from_pixels(np.column_stack([u.ravel(), v.ravel()]).astype(float))
     )
-    rays = np.column_stack([xy, np.ones(len(xy))])  # camera frame, z = 1: the ray parameter is the depth
-    hit_depth = np.full(len(z), np.inf)
-    for box in boxes.values() if hasattr(boxes, "values") else boxes:
-        box_from_cam = np.linalg.inv(box.rig_from_box) @ camera.world_from_camera
-        o = box_from_cam[:3, 3]
-        dirs = rays @ box_from_cam[:3, :3].T
-        half = np.asarray(box.size_m) / 2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1 = (-half - o) / dirs
-            t2 = (half - o) / dirs
-        t_near = np.nanmax(np.minimum(t1, t2), axis=1)
-        t_far = np.nanmin(np.maximum(t1, t2), axis=1)
-        hit = (t_near <= t_far) & (t_far > 0)
-        hit_depth = np.where(hit, np.minimum(hit_depth, np.maximum(t_near, 0.0)), hit_depth)
-    behind = z > hit_depth + min_gap_m
-    removed[rows[behind], cols[behind]] = True
-    out = d.copy()
-    out[removed] = 0
-    k = int(behind.sum())
-    return PierceResult(out, removed, k, n - k)
+    grid = np.ascontiguousarray(xy.reshape(h, w, 2), dtype=np.float64)
+    if len(_RAYS) > 16:
+        _RAYS.clear()
+    _RAYS[key] = (camera, grid)
+    return grid
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _behind_boxes(d, rays, box_from_cam, half, min_gap, out, removed):
+    """Per point: the depth where the camera ray (z = 1, so the ray parameter is the depth) enters the nearest
+    box (slab test in each box's frame, axes the ray is parallel to ignored as NaN); removed when the point lies
+    more than ``min_gap`` behind it. Returns (points, removed)."""
+    n = 0
+    k = 0
+    nb = box_from_cam.shape[0]
+    for r in range(d.shape[0]):
+        for c in range(d.shape[1]):
+            z = d[r, c]
+            out[r, c] = z
+            removed[r, c] = False
+            if not (z > 0):
+                continue
+            n += 1
+            x, y = rays[r, c, 0], rays[r, c, 1]
+            hit_depth = np.inf
+            for b in range(nb):
+                m = box_from_cam[b]
+                t_near = -np.inf
+                t_far = np.inf
+                seen_near = False
+                seen_far = False
+                for a in range(3):
+                    o = m[a, 3]
+                    dirn = m[a, 0] * x + m[a, 1] * y + m[a, 2]
+                    t1 = (-half[b, a] - o) / dirn
+                    t2 = (half[b, a] - o) / dirn
+                    lo = min(t1, t2)
+                    hi = max(t1, t2)
+                    if not np.isnan(lo):
+                        t_near = lo if not seen_near else max(t_near, lo)
+                        seen_near = True
+                    if not np.isnan(hi):
+                        t_far = hi if not seen_far else min(t_far, hi)
+                        seen_far = True
+                if not seen_near:
+                    t_near = np.nan
+                if not seen_far:
+                    t_far = np.nan
+                if t_near <= t_far and t_far > 0:
+                    hit_depth = min(hit_depth, max(t_near, 0.0))
+            if np.float64(z) > hit_depth + min_gap:
+                removed[r, c] = True
+                out[r, c] = 0
+                k += 1
+    return n, k
