@@ -294,3 +294,36 @@ def test_occluder_mask_geometry_is_the_whole_image_computation(fp):
     )
     np.testing.assert_array_equal(g["rr"], rows - r0)
     assert g["n_mask"] == mask.sum()
+
+
+def test_splat_cache_gives_the_full_splat_of_each_new_frame(drift):
+    """Between scans the pipeline keeps each view's splat geometry and looks up only the new frame's colours.
+    Oracle: render() without a cache on the same inputs. The cache is used only while the depth object, the skip
+    mask object and the view's pose and intrinsics are the same; otherwise it splats again."""
+    from teleview.views import render
+
+    pipe = ViewPipeline(drift.rig, PipelineConfig(threads=1))
+    f0 = {n: drift.camera_frame(n, 0) for n in drift.rig.cameras}
+    res = pipe.process(f0, drift.lidar_scan(0))
+    depths = res.depths
+    skip = {n: m for n, m in pipe._work["masks_small"].items() if n != pipe.camera_a}
+    view = pipe.novel_cameras["between"]
+    cache: dict = {}
+    for seq in (0, 3, 6):  # frames move (the person walks) while depth and view stay
+        frames = {n: drift.camera_frame(n, seq).image for n in drift.rig.cameras}
+        got = render(drift.rig, frames, depths, view, skip=skip, cache=cache)
+        want = render(drift.rig, frames, depths, view, skip=skip)
+        np.testing.assert_array_equal(got.image, want.image)
+        np.testing.assert_array_equal(got.depth, want.depth)
+        assert got.n_holes == want.n_holes
+    assert set(cache) == set(drift.rig.cameras)
+    kept = {n: e["winner"] for n, e in cache.items()}
+    # a moved view splats again (and gives the full splat)
+    moved = view.with_pose(view.world_from_camera @ as_transform(None, [0.3, 0.0, 0.0]))
+    got = render(drift.rig, frames, depths, moved, skip=skip, cache=cache)
+    np.testing.assert_array_equal(got.image, render(drift.rig, frames, depths, moved, skip=skip).image)
+    assert all(cache[n]["winner"] is not kept[n] for n in cache)
+    # a new depth object (a new scan) splats again
+    new_depths = {n: d.copy() * 1.01 for n, d in depths.items()}
+    got = render(drift.rig, frames, new_depths, moved, skip=skip, cache=cache)
+    np.testing.assert_array_equal(got.image, render(drift.rig, frames, new_depths, moved, skip=skip).image)

@@ -108,6 +108,7 @@ def test_warm_up_compiles_every_kernel(pipe):
         occluder._refill_from_b,
         occluder._composite,
         novel._splat,
+        novel._gather,
         novel._merge,
         novel._push_colour,
         novel._pull_colour,

@@ -49,8 +49,9 @@ class RenderResult:
 
 
 @njit(cache=True, nogil=True)
-def _splat(grid, depth, colour, skip, rot, trans, fx, fy, cx, cy, src_f, max_rad, near, zbuf, cbuf):
-    """Z-buffered splats of the source pixels into (zbuf, cbuf); returns the points that land near the view.
+def _splat(grid, depth, colour, skip, rot, trans, fx, fy, cx, cy, src_f, max_rad, near, zbuf, cbuf, winner):
+    """Z-buffered splats of the source pixels into (zbuf, cbuf, and in ``winner`` the flat index of the source
+    pixel each target pixel shows, -1 where none); returns the points that land near the view.
     Pixel index floor(u + 0.5), as an int() of a positive number; half-size 0 (the usual
     case at equal resolutions) writes one pixel without the square loop."""
     hs, ws = depth.shape
@@ -91,6 +92,7 @@ def _splat(grid, depth, colour, skip, rot, trans, fx, fy, cx, cy, src_f, max_rad
                     cbuf[vi, ui, 0] = colour[r, c, 0]
                     cbuf[vi, ui, 1] = colour[r, c, 1]
                     cbuf[vi, ui, 2] = colour[r, c, 2]
+                    winner[vi, ui] = r * ws + c
                 continue
             for vv in range(max(vi - rad, 0), min(vi + rad + 1, ht)):
                 for uu in range(max(ui - rad, 0), min(ui + rad + 1, wt)):
@@ -99,7 +101,28 @@ def _splat(grid, depth, colour, skip, rot, trans, fx, fy, cx, cy, src_f, max_rad
                         cbuf[vv, uu, 0] = colour[r, c, 0]
                         cbuf[vv, uu, 1] = colour[r, c, 1]
                         cbuf[vv, uu, 2] = colour[r, c, 2]
+                        winner[vv, uu] = r * ws + c
     return n
+
+
+@njit(cache=True, nogil=True)
+def _gather(winner, colour, cbuf):
+    """cbuf = the colour of each target pixel's winning source pixel (0 where none): the splat's colours again
+    for a new frame whose depth and view are unchanged."""
+    ws = colour.shape[1]
+    for v in range(winner.shape[0]):
+        for u in range(winner.shape[1]):
+            i = winner[v, u]
+            if i >= 0:
+                r = i // ws
+                c = i - r * ws
+                cbuf[v, u, 0] = colour[r, c, 0]
+                cbuf[v, u, 1] = colour[r, c, 1]
+                cbuf[v, u, 2] = colour[r, c, 2]
+            else:
+                cbuf[v, u, 0] = 0
+                cbuf[v, u, 1] = 0
+                cbuf[v, u, 2] = 0
 
 
 @njit(cache=True, nogil=True)
@@ -305,22 +328,43 @@ def splat_camera(
     config: RenderConfig = RenderConfig(),
     skip: np.ndarray | None = None,
     out: tuple[np.ndarray, np.ndarray] | None = None,
+    cache: dict | None = None,
 ) -> Splat:
     """Splat the rig camera ``name`` (``frame``: Frame or (H, W, 3) uint8; ``depth``: (h, w) float32 metres, the
     image is resampled to it; ``skip``: (h, w) bool source pixels left out) into the virtual ``camera``.
-    ``out``: (zbuf, cbuf) buffers of the view's size to write into (reset here), e.g. slices of one stack."""
+    ``out``: (zbuf, cbuf) buffers of the view's size to write into (reset here), e.g. slices of one stack.
+
+    ``cache``: a dict kept by the caller between frames. Where it holds this camera's splat for the same
+    ``depth`` and ``skip`` objects (so never edit them in place), the same view pose and intrinsics and the same
+    config, only the colours are looked up again (which source pixel each view pixel shows is unchanged); the
+    result is the one a full splat gives."""
     h, w = camera.height, camera.width
     if out is None:
         zbuf = np.full((h, w), np.inf, np.float32)
         cbuf = np.zeros((h, w, 3), np.uint8)
     else:
         zbuf, cbuf = out
-        zbuf.fill(np.inf)
-        cbuf.fill(0)
     src_cam = rig.camera(name)
     d = np.ascontiguousarray(depth, dtype=np.float32)
     hs, ws = d.shape
     img = np.ascontiguousarray(resize_to(_image_of(frame), hs, ws))
+    weight = 1.0 / (0.05 + float(np.linalg.norm(src_cam.centre_in_world - camera.centre_in_world)))
+    view_key = (
+        camera.width,
+        camera.height,
+        camera.K.tobytes(),
+        camera.camera_from_world.tobytes(),
+        src_cam.camera_from_world.tobytes(),
+        config,
+    )
+    hit = cache.get(name) if cache is not None else None
+    if hit is not None and hit["depth"] is depth and hit["skip"] is skip and hit["view"] == view_key:
+        np.copyto(zbuf, hit["zbuf"])
+        _gather(hit["winner"], img, cbuf)
+        return Splat(zbuf, cbuf, weight, hit["n"])
+    zbuf.fill(np.inf)
+    cbuf.fill(0)
+    winner = np.full((h, w), -1, np.int32)
     grid = normalised_grid(src_cam, hs, ws)
     t = camera.camera_from_world @ src_cam.world_from_camera
     sk = np.zeros((hs, ws), np.bool_) if skip is None else np.ascontiguousarray(skip, dtype=np.bool_)
@@ -341,8 +385,17 @@ def splat_camera(
         float(config.near_m),
         zbuf,
         cbuf,
+        winner,
     )
-    weight = 1.0 / (0.05 + float(np.linalg.norm(src_cam.centre_in_world - camera.centre_in_world)))
+    if cache is not None:
+        cache[name] = {
+            "depth": depth,
+            "skip": skip,
+            "view": view_key,
+            "zbuf": zbuf.copy(),
+            "winner": winner,
+            "n": int(n),
+        }
     return Splat(zbuf, cbuf, weight, int(n))
 
 
@@ -396,12 +449,14 @@ def render(
     camera: CameraModel,
     config: RenderConfig = RenderConfig(),
     skip: Mapping[str, np.ndarray] | None = None,
+    cache: dict | None = None,
 ) -> RenderResult:
     """Render the virtual pinhole ``camera`` (pose = rig_from_camera) from ``frames`` (Frame or (H, W, 3) uint8 per
     camera name) and dense ``depths`` ((h, w) float32 metres per camera name, any resolution: the image is
     resampled to it). ``skip`` marks source pixels (at depth resolution) not to splat (for example an occluder).
     Cameras missing a frame or a depth are left out; with none at all the view is black and nothing is covered.
-    It is :func:`splat_camera` for each camera, then :func:`compose`.
+    It is :func:`splat_camera` for each camera, then :func:`compose`. ``cache``: a dict the caller keeps for this
+    view between frames (see :func:`splat_camera`).
     """
     names = [n for n in frames if n in depths and n in rig.cameras and frames[n] is not None]
     zbufs = np.empty((len(names), camera.height, camera.width), np.float32)
@@ -416,6 +471,7 @@ def render(
             config,
             None if skip is None else skip.get(n),
             (zbufs[i], cbufs[i]),
+            cache,
         )
         for i, n in enumerate(names)
     ]

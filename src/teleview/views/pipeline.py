@@ -239,6 +239,8 @@ class ViewPipeline:
         self._work_key: tuple | None = None
         #: camera -> (the scan work's key it was completed for, dense depth)
         self._dense: dict[str, tuple[tuple, np.ndarray]] = {}
+        #: novel view -> its splat cache (views.novel.splat_camera)
+        self._splats: dict[str, dict] = {}
         self._pool = None
         self.frames_processed = 0
         self.errors: dict[str, int] = {}
@@ -264,6 +266,7 @@ class ViewPipeline:
         self._work = None
         self._work_key = None
         self._dense = {}
+        self._splats = {}
 
     def warm_up(self) -> None:
         """Run every stage once on synthetic data of the real sizes, so no frame of the stream waits for numba."""
@@ -291,8 +294,9 @@ class ViewPipeline:
         for k in range(2):
             scan = Scan(pts, self.lidar.name, k, k, beam=bb.ravel(), column=cc.ravel())
             self.process(frames, scan)
+        self.process(frames, None)  # a frame between scans: the kept depth and splats
         self.filter, self._scan, self.frames_processed = state
-        self._work, self._work_key, self._dense = None, None, {}
+        self._work, self._work_key, self._dense, self._splats = None, None, {}, {}
 
     # -- the loop ---------------------------------------------------------------------------------------------
     def _stage(self, name, flags, fn, *args, **kwargs):
@@ -606,7 +610,9 @@ class ViewPipeline:
             kept = self._dense.get(name)
             if not cfg.depth_per_frame and kept is not None and kept[0] == key:
                 depths[name] = kept[1]
-                jobs[name] = (self._small, (name, img))
+                if not (name == self.camera_a and work["mask_a"] is not None):
+                    # (camera A's novel-view source is its refilled frame, resized after the occluder stage)
+                    jobs[name] = (self._small, (name, img))
                 continue
             ignore = masks_small.get(name) if name == self.camera_a else None
             jobs[name] = (self._complete_one, (name, img, sparse, ignore, cfg.threads > 1))
@@ -633,11 +639,19 @@ class ViewPipeline:
         if en["novel"] and depths:
             srcs = self._novel_sources(images, smalls, augmented, mask_a)
             skip = {n: m for n, m in masks_small.items() if n != self.camera_a}
-            render_fn = gpu_render if self.backend == "gpu" else render
-            jobs = {
-                vname: (render_fn, (rig, srcs, depths, vcam, cfg.render, skip))
-                for vname, vcam in self.novel_cameras.items()
-            }
+            if self.backend == "gpu":
+                jobs = {
+                    vname: (gpu_render, (rig, srcs, depths, vcam, cfg.render, skip))
+                    for vname, vcam in self.novel_cameras.items()
+                }
+            else:  # between scans only the colours change: each view keeps its splats' geometry
+                jobs = {
+                    vname: (
+                        render,
+                        (rig, srcs, depths, vcam, cfg.render, skip, self._splats.setdefault(vname, {})),
+                    )
+                    for vname, vcam in self.novel_cameras.items()
+                }
             for vname, rr in self._stage_many("novel", flags, jobs).items():
                 novel[vname] = rr.image
                 counts[f"novel_{vname}_holes"] = rr.n_holes
