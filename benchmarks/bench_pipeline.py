@@ -42,10 +42,14 @@ for seq in range(50):
     inputs.append((fr, scan))
 import os
 threads = int(os.environ.get("TELEVIEW_BENCH_THREADS", "1"))
-pipe = ViewPipeline(drift.rig, PipelineConfig(threads=threads) if threads != 1 else PipelineConfig())
+pipe = ViewPipeline(drift.rig, PipelineConfig(threads=threads))
 rows = [pipe.process(fr, scan).stage_ms for fr, scan in inputs]
+sf = np.array([scan is not None for _, scan in inputs])
 print(json.dumps({k: {"median_ms": float(np.median([r[k] for r in rows])),
-                      "mean_ms": float(np.mean([r[k] for r in rows]))} for k in rows[0]}))
+                      "mean_ms": float(np.mean([r[k] for r in rows])),
+                      "scan_frame_median_ms": float(np.median([r[k] for r, s in zip(rows, sf) if s])),
+                      "between_scans_median_ms": float(np.median([r[k] for r, s in zip(rows, sf) if not s]))}
+                  for k in rows[0]}))
 """
 
 
@@ -88,10 +92,11 @@ def before_after(rev: str, rounds: int, threads: int = 1) -> dict:
         tag: {k: float(np.median([r["stages"][k]["median_ms"] for r in rs])) for k in rs[0]["stages"]}
         for tag, rs in runs.items()
     }
-    out["mean_of_runs_ms"] = {
-        tag: {k: float(np.median([r["stages"][k]["mean_ms"] for r in rs])) for k in rs[0]["stages"]}
-        for tag, rs in runs.items()
-    }
+    for kind in ("mean", "scan_frame_median", "between_scans_median"):
+        out[f"{kind}_of_runs_ms"] = {
+            tag: {k: float(np.median([r["stages"][k][f"{kind}_ms"] for r in rs])) for k in rs[0]["stages"]}
+            for tag, rs in runs.items()
+        }
     out["machine"]["loadavg_after"] = list(os.getloadavg())
     return out
 
@@ -107,12 +112,18 @@ def main() -> None:
     ap.add_argument("--before", metavar="REV", help="speed only: git revision REV against the working tree")
     ap.add_argument("--rounds", type=int, default=3, help="with --before: alternations in fresh processes")
     ap.add_argument(
-        "--threads", type=int, default=1, help="with --before: PipelineConfig(threads=T) for both"
+        "--threads",
+        type=int,
+        default=2,
+        help="with --before: PipelineConfig(threads=T) for both (the default's 2)",
+    )
+    ap.add_argument(
+        "--out", help="with --before: where to write (default benchmarks/results/pipeline_before_after.json)"
     )
     args = ap.parse_args()
     if args.before:
         result = before_after(args.before, args.rounds, args.threads)
-        out = REPO / "benchmarks" / "results" / "pipeline_before_after.json"
+        out = Path(args.out) if args.out else REPO / "benchmarks" / "results" / "pipeline_before_after.json"
         out.write_text(json.dumps(result, indent=2) + "\n")
         for tag in ("before", "after"):
             print(tag, {k: round(v, 1) for k, v in result["median_of_runs_ms"][tag].items()})

@@ -90,7 +90,7 @@ def normalised_bounds(camera: CameraModel, margin: float = 0.25) -> tuple[float,
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _zbuffer(u, v, z, t, idx, h, w, depth, time_img, index_img):
     hidden = 0
     for i in range(u.shape[0]):
@@ -128,7 +128,7 @@ def pixel_from_normalised(x, y, k, dist, has_dist):
     return k[0, 0] * xd + k[0, 1] * yd + k[0, 2], k[1, 1] * yd + k[1, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _project_pinhole(
     pts, rot, trans, k, dist, has_dist, bounds, min_depth, t, h, w, depth, time_img, index_img
 ):

@@ -343,8 +343,11 @@ def pipeline_speed(
         "malloc_tuned": tune_allocator(),
     }
     variants = [(m, PipelineConfig(completion=m)) for m in methods]
-    if "guided" in methods:  # the same pipeline with completion and novel views in one thread (the baseline)
+    if "guided" in methods:
+        # the baselines: completion and novel views in one thread; depth completed and splatted for every frame
         variants.append(("guided_1_thread", PipelineConfig(completion="guided", threads=1)))
+        variants.append(("guided_depth_per_frame", PipelineConfig(completion="guided", depth_per_frame=True)))
+    scan_frame = np.array([scan is not None for _, scan in inputs])
     for method, config in variants:
         t0 = time.perf_counter()
         pipe = ViewPipeline(drift.rig, config)
@@ -362,6 +365,11 @@ def pipeline_speed(
             "median_ms": {k: float(np.median(v)) for k, v in table.items()},
             "p90_ms": {k: float(np.percentile(v, 90)) for k, v in table.items()},
             "mean_ms": {k: float(np.mean(v)) for k, v in table.items()},
+            # frames that brought a new scan (filter, projection, pierce, ground, completion run) and the others
+            "scan_frames": int(scan_frame.sum()),
+            "scan_frame_median_ms": {k: float(np.median(v[scan_frame])) for k, v in table.items()},
+            "between_scans_median_ms": {k: float(np.median(v[~scan_frame])) for k, v in table.items()},
+            "mean_fps": float(1000.0 / np.mean(table["total"])),
         }
     if "guided" in out and "ipbasic" in out:
         out["total_ratio_guided_over_ipbasic"] = (
@@ -461,13 +469,21 @@ def format_table(r: dict) -> str:
         f"{w['psnr_db_all_holes_filled']:.1f} dB all (unwarped {w['psnr_db_unwarped_left']:.1f} dB)"
     )
     s = r["pipeline_speed"]
-    for k in ("guided", "ipbasic", "guided_1_thread"):
+    for k in ("guided", "ipbasic", "guided_1_thread", "guided_depth_per_frame"):
         if k in s:
             md = s[k]["median_ms"]
-            lines.append(
+            line = (
                 f"pipeline {s['size'][0]}x{s['size'][1]} ({k}): median total {md['total']:.1f} ms, depth "
                 f"{md['depth']:.1f} ms (thesis 50 / 37 ms; target 25 / 12 ms); first frame "
                 f"{s[k]['first_frame_ms']:.1f} ms; " + ", ".join(f"{st} {md[st]:.1f}" for st in md)
             )
+            if "scan_frame_median_ms" in s[k]:
+                sm = s[k]["scan_frame_median_ms"]
+                line += (
+                    f"\n  frames with a new scan ({s[k]['scan_frames']}): median total {sm['total']:.1f} ms, depth "
+                    f"stages {sm['depth']:.1f} ms; between scans {s[k]['between_scans_median_ms']['total']:.1f} ms; "
+                    f"mean {s[k]['mean_ms']['total']:.1f} ms ({s[k]['mean_fps']:.1f} fps)"
+                )
+            lines.append(line)
     lines.append(f"machine: {r['machine']['cpu_count']} CPUs, load {r['machine']['loadavg']}")
     return "\n".join(lines)

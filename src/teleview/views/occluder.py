@@ -101,7 +101,7 @@ def points_in_occluders(
     return inside
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rig_and_boxes(pts, rig_from_lidar, box_from_rig, half, out, finite, inside):
     for i in range(pts.shape[0]):
         x = np.float64(pts[i, 0])

@@ -357,6 +357,89 @@ class ViewPipeline:
         dcam = self._depth_cams[name]
         return resize_to(img, dcam.height, dcam.width)
 
+    def _mask_a(self, occ_pts, flags):
+        """(camera A's full-size occluder mask, read-only as it is kept for the scan, or None; ms)."""
+        t0 = time.perf_counter()
+        rig = self.rig
+        mask_a = self._stage(
+            "occluder",
+            flags,
+            occluder_mask,
+            occ_pts,
+            rig.camera(self.camera_a),
+            config=self._occ_cfg,
+            boxes=rig.occluders,
+        )
+        if mask_a is not None:
+            mask_a.setflags(
+                write=False
+            )  # kept for the scan: read-only, so its geometry is cached by identity
+        return mask_a, _ms(t0)
+
+    def _camera_work(self, name, pts_lidar, times, occ, occ_pts, plane, cur, flags):
+        """One camera's share of the scan work: projection, pierce-through removal, ground seeds, occluder mask
+        at depth resolution. Returns (sparse depth or None, mask or None, counts, ms per stage, points removed)."""
+        rig, en, dcam = self.rig, self.enabled, self._depth_cams[name]
+        counts: dict[str, int] = {}
+        ms = {"project": 0.0, "pierce": 0.0, "ground": 0.0, "occluder": 0.0}
+        removed = 0
+        use, tt = pts_lidar, times
+        if occ is not None and name == self.camera_a:
+            use, tt = pts_lidar[~occ], times[~occ]  # depth of what lies behind the occluder
+        t0 = time.perf_counter()
+        proj = self._stage("project", flags, project_scan, use, dcam, self._camera_from_lidar[name], tt)
+        ms["project"] += _ms(t0)
+        if proj is None:
+            return None, None, counts, ms, 0
+        counts[f"{name}_projected"] = proj.n_pixels
+        counts[f"{name}_behind"] = proj.n_behind
+        if proj.no_overlap and cur is not None and pts_lidar.shape[0]:
+            flags.append(f"no_lidar_overlap: {name}")
+        sparse = proj.depth
+        t0 = time.perf_counter()
+        if en["pierce"]:
+            pr = self._stage("pierce", flags, remove_pierce_through, sparse, self._pierce[name])
+            if pr is not None:
+                sparse = pr.depth
+                removed += pr.n_removed
+        if en["pierce"] and occ is not None and name != self.camera_a:
+            present = {
+                k: b
+                for k, b in rig.occluders.items()
+                if int(points_in_occluders(occ_pts, [b], self._occ_cfg.point_margin_m).sum())
+                >= self._occ_cfg.min_points
+            }
+            if present:  # points behind the occluder as this camera sees it (the lidar may barely see it)
+                pb = self._stage("pierce", flags, remove_behind_boxes, sparse, dcam, present)
+                if pb is not None:
+                    sparse = pb.depth
+                    removed += pb.n_removed
+        ms["pierce"] += _ms(t0)
+        if plane is not None:
+            t0 = time.perf_counter()
+            if sparse is proj.depth:
+                sparse = sparse.copy()
+            grid = normalised_grid(rig.camera(name), dcam.height, dcam.width)
+            seeds = self._stage("ground", flags, seed_ground, sparse, dcam, grid, plane)
+            counts[f"{name}_ground_seeds"] = int(seeds or 0)
+            ms["ground"] += _ms(t0)
+        mask = None
+        if occ_pts.shape[0]:
+            t0 = time.perf_counter()
+            mask = self._stage(
+                "occluder",
+                flags,
+                occluder_mask,
+                occ_pts,
+                rig.camera(name),
+                dcam.height,
+                dcam.width,
+                self._occ_cfg,
+                rig.occluders,
+            )
+            ms["occluder"] += _ms(t0)
+        return sparse, mask, counts, ms, removed
+
     def _scan_work(self, cur: Scan | None, stage_ms: dict[str, float]) -> dict:
         """Everything that depends on the scan only (not on the frames): done once per scan and kept.
 
@@ -409,84 +492,34 @@ class ViewPipeline:
 
         sparse_by_cam: dict[str, np.ndarray] = {}
         masks_small: dict[str, np.ndarray] = {}
-        removed_total = 0
-        for name in rig.cameras:
-            dcam = self._depth_cams[name]
-            use, tt = pts_lidar, times
-            if occ is not None and name == self.camera_a:
-                use, tt = pts_lidar[~occ], times[~occ]  # depth of what lies behind the occluder
-            t0 = time.perf_counter()
-            proj = self._stage("project", flags, project_scan, use, dcam, self._camera_from_lidar[name], tt)
-            stage_ms["project"] += _ms(t0)
-            if proj is None:
-                continue
-            counts[f"{name}_projected"] = proj.n_pixels
-            counts[f"{name}_behind"] = proj.n_behind
-            if proj.no_overlap and cur is not None and pts_lidar.shape[0]:
-                flags.append(f"no_lidar_overlap: {name}")
-            sparse = proj.depth
-            t0 = time.perf_counter()
-            if en["pierce"]:
-                pr = self._stage("pierce", flags, remove_pierce_through, sparse, self._pierce[name])
-                if pr is not None:
-                    sparse = pr.depth
-                    removed_total += pr.n_removed
-            if en["pierce"] and occ is not None and name != self.camera_a:
-                present = {
-                    k: b
-                    for k, b in rig.occluders.items()
-                    if int(points_in_occluders(occ_pts, [b], self._occ_cfg.point_margin_m).sum())
-                    >= self._occ_cfg.min_points
-                }
-                if present:  # points behind the occluder as this camera sees it (the lidar may barely see it)
-                    pb = self._stage("pierce", flags, remove_behind_boxes, sparse, dcam, present)
-                    if pb is not None:
-                        sparse = pb.depth
-                        removed_total += pb.n_removed
-            stage_ms["pierce"] += _ms(t0)
-            if plane is not None:
-                t0 = time.perf_counter()
-                if sparse is proj.depth:
-                    sparse = sparse.copy()
-                grid = normalised_grid(rig.camera(name), dcam.height, dcam.width)
-                seeds = self._stage("ground", flags, seed_ground, sparse, dcam, grid, plane)
-                counts[f"{name}_ground_seeds"] = int(seeds or 0)
-                stage_ms["ground"] += _ms(t0)
-            sparse_by_cam[name] = sparse
-            if counts["occluder_points"]:
-                t0 = time.perf_counter()
-                m = self._stage(
-                    "occluder",
-                    flags,
-                    occluder_mask,
-                    occ_pts,
-                    rig.camera(name),
-                    dcam.height,
-                    dcam.width,
-                    self._occ_cfg,
-                    rig.occluders,
-                )
-                stage_ms["occluder"] += _ms(t0)
-                if m is not None:
-                    masks_small[name] = m
-        counts["pierce_removed"] = removed_total
-        mask_a = None
+        # per camera (in parallel threads: the kernels release the GIL), and camera A's full-size occluder mask
+        jobs = {
+            name: (self._camera_work, (name, pts_lidar, times, occ, occ_pts, plane, cur, flags))
+            for name in rig.cameras
+        }
         if counts["occluder_points"]:
-            t0 = time.perf_counter()
-            mask_a = self._stage(
-                "occluder",
-                flags,
-                occluder_mask,
-                occ_pts,
-                rig.camera(self.camera_a),
-                config=self._occ_cfg,
-                boxes=rig.occluders,
-            )
-            stage_ms["occluder"] += _ms(t0)
-            if mask_a is not None:
-                mask_a.setflags(
-                    write=False
-                )  # kept for the scan: read-only, so its geometry is cached by identity
+            jobs[None] = (self._mask_a, (occ_pts, flags))
+        done = self._stage_many("scan", flags, jobs)
+        mask_a, ms_a = done.pop(None, (None, 0.0))
+        stage_ms["occluder"] += ms_a
+        removed_total = 0
+        parallel = self.config.threads > 1 and len(jobs) > 1
+        per_stage: dict[str, list[float]] = {}
+        for name in rig.cameras:
+            if name not in done:
+                continue
+            sparse, mask, cam_counts, ms, removed = done[name]
+            counts.update(cam_counts)
+            removed_total += removed
+            for stage, v in ms.items():
+                per_stage.setdefault(stage, []).append(v)
+            if sparse is not None:
+                sparse_by_cam[name] = sparse
+            if mask is not None:
+                masks_small[name] = mask
+        for stage, v in per_stage.items():  # cameras side by side: the slowest camera's time of each stage
+            stage_ms[stage] += max(v) if parallel else sum(v)
+        counts["pierce_removed"] = removed_total
         self._plane = plane
         self._work = {
             "counts": counts,
