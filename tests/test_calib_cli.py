@@ -222,3 +222,58 @@ def test_calib_targetless_bad_input_is_named_before_colmap_runs(tmp_path):
         )
     with pytest.raises(ValueError, match="at least 3 images"):
         calibrate_targetless([Path(p) for p in paths[:2]], tmp_path / "c", None)
+
+
+@pytest.mark.slow
+def test_calib_targetless_end_to_end_on_the_rendered_dolly(tmp_path):
+    """`teleview calib targetless` with real structure from motion (pycolmap: SIFT, matching, incremental
+    mapping; about 40 s here) on the 15 rendered views of the simulated dolly, scaled by the known travel of
+    camera 0. Oracle: the simulator's exact camera poses and focal lengths. Measured in
+    benchmarks/results/calib_targetless.json: column distance MSE 0.26 mm^2, focal error 0.15 %."""
+    from teleview.calibration.simulate import DollyConfig, simulate_dolly
+    from teleview.calibration.targetless import render_dolly
+    from teleview.rig import load_rig
+
+    cfg = DollyConfig()
+    data = simulate_dolly(cfg)
+    paths = render_dolly(data, tmp_path / "images")
+    last = cfg.n_positions - 1
+    travel = last * cfg.dolly_step_m
+    out = tmp_path / "rig.toml"
+    res = runner.invoke(
+        app,
+        [
+            "calib",
+            "targetless",
+            *map(str, paths),
+            "--known-distance",
+            "cam0@pos0",
+            f"cam0@pos{last}",
+            str(travel),
+            "--work",
+            str(tmp_path / "colmap"),
+            "--out",
+            str(out),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert f"registered {len(paths)}/{len(paths)} images" in res.output
+    rig = load_rig(out)
+    assert len(rig.cameras) == len(paths)
+    # camera-centre distances against the exact ones (rig.toml is in cam0@pos0's frame: distances are invariant)
+    names = sorted(rig.cameras)
+    centre = {n: rig.camera(n).centre_in_world for n in names}
+    truth = {f"cam{c}@pos{p}": pose[:3, 3] for (c, p), pose in data.world_from_camera.items()}
+    errs = [
+        np.linalg.norm(centre[a] - centre[b]) - np.linalg.norm(truth[a] - truth[b])
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+    ]
+    assert np.sqrt(np.mean(np.square(errs))) < 0.002  # 2 mm over baselines of 0.1-0.5 m
+    # the known distance holds exactly
+    d = np.linalg.norm(centre["cam0@pos0"] - centre[f"cam0@pos{last}"])
+    assert d == pytest.approx(travel, rel=1e-6)
+    # focal lengths of every view within 1 % of the truth
+    for n in names:
+        c = int(n[3])
+        assert rig.camera(n).fx == pytest.approx(data.cameras[c].fx, rel=0.01)
