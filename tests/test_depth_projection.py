@@ -262,6 +262,15 @@ def test_ground_plane_fit_is_the_trimmed_least_squares_of_numpy(rng):
     np.testing.assert_allclose(plane.normal, nrm / np.linalg.norm(nrm), atol=1e-10)
     assert plane.offset == pytest.approx(-coef[2] / np.linalg.norm(nrm), abs=1e-9)
     assert plane.inliers == len(cand)
+    # non-finite rows and rows left out by `select` do not change the fit (the pipeline passes the whole scan)
+    bad = np.array([[np.nan, 0, -1.8], [0, np.inf, -1.8], [1.0, 1.0, -np.inf], [2.0, 2.0, np.nan]])
+    extra = np.column_stack([rng.uniform(-10, 40, (300, 2)), np.full(300, -3.0)])  # a pit, deselected
+    everything = np.concatenate([pts, bad, extra])
+    select = np.r_[np.ones(len(pts) + len(bad), bool), np.zeros(len(extra), bool)]
+    again = fit_ground_plane(everything, select=select)
+    assert again == plane
+    with pytest.raises(ValueError, match="select must be"):
+        fit_ground_plane(everything, select=select[:10])
 
 
 def test_no_ground_plane_from_a_slope_or_nothing(rng):

@@ -34,20 +34,25 @@ def fit_ground_plane(
     inlier_m: float = 0.04,
     max_tilt_deg: float = 15.0,
     min_inliers: int = 200,
+    select: np.ndarray | None = None,
 ) -> GroundPlane | None:
     """Least-squares plane z = a x + b y + c through the lowest ``band_m`` of the points, refitted on the points
     within ``inlier_m`` of it (the threshold shrinks from the band to ``inlier_m`` over the iterations, so points
-    of walls that reach the floor drop out).
+    of walls that reach the floor drop out). Points that are not finite, and with ``select`` ((N,) bool) those
+    not selected, are left out.
 
     Returns ``None`` (no plane) with fewer than ``min_inliers`` inliers or a normal tilted more than
     ``max_tilt_deg`` from rig z.
     """
-    p = np.asarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
-    p = p[np.isfinite(p).all(axis=1)]
-    if p.shape[0] < min_inliers:
+    p = np.ascontiguousarray(np.asarray(points_in_rig, dtype=np.float64).reshape(-1, 3))
+    use = np.ones(p.shape[0], np.bool_) if select is None else np.ascontiguousarray(select, dtype=np.bool_)
+    if use.shape != (p.shape[0],):
+        raise ValueError(f"fit_ground_plane: select must be ({p.shape[0]},) bool, got {use.shape}")
+    z = _usable_heights(p, use)
+    if z.shape[0] < min_inliers:
         return None
-    z0 = np.percentile(p[:, 2], 2.0)
-    base = p[p[:, 2] < z0 + band_m]
+    z0 = np.percentile(z, 2.0)
+    base = _rows_below(p, use, z0 + band_m)
     if base.shape[0] < min_inliers:
         return None
     coef, inliers, rms = _fit_trimmed(
@@ -63,6 +68,48 @@ def fit_ground_plane(
     return GroundPlane(
         (float(n[0]), float(n[1]), float(n[2])), float(-coef[2] / norm), int(inliers), float(rms)
     )
+
+
+@njit(cache=True, nogil=True)
+def _usable_heights(p, use):
+    """z of the selected rows whose three coordinates are finite, in row order."""
+    n = 0
+    z = np.empty(p.shape[0])
+    for i in range(p.shape[0]):
+        if use[i] and np.isfinite(p[i, 0]) and np.isfinite(p[i, 1]) and np.isfinite(p[i, 2]):
+            z[n] = p[i, 2]
+            n += 1
+    return z[:n]
+
+
+@njit(cache=True, nogil=True)
+def _rows_below(p, use, z_max):
+    """The selected, finite rows with z below ``z_max``, in row order ((M, 3) float64)."""
+    n = 0
+    for i in range(p.shape[0]):
+        if (
+            use[i]
+            and np.isfinite(p[i, 0])
+            and np.isfinite(p[i, 1])
+            and np.isfinite(p[i, 2])
+            and p[i, 2] < z_max
+        ):
+            n += 1
+    out = np.empty((n, 3))
+    k = 0
+    for i in range(p.shape[0]):
+        if (
+            use[i]
+            and np.isfinite(p[i, 0])
+            and np.isfinite(p[i, 1])
+            and np.isfinite(p[i, 2])
+            and p[i, 2] < z_max
+        ):
+            out[k, 0] = p[i, 0]
+            out[k, 1] = p[i, 1]
+            out[k, 2] = p[i, 2]
+            k += 1
+    return out
 
 
 @njit(cache=True, nogil=True)

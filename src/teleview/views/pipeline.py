@@ -475,7 +475,6 @@ class ViewPipeline:
         )
         if not finite.all():
             counts["scan_nonfinite"] = int((~finite).sum())
-        pts_rig = pts_all[finite]
         occ = occ_all if use_boxes else None
         counts["occluder_points"] = 0 if occ is None else int(occ.sum())
         occ_pts = pts_all[occ] if occ is not None else np.zeros((0, 3))
@@ -484,8 +483,10 @@ class ViewPipeline:
         t0 = time.perf_counter()
         plane = None
         if en["ground"] and cur is not None:
-            sel = np.ones(pts_rig.shape[0], bool) if occ is None else ~occ[finite]
-            plane = self._stage("ground", flags, fit_ground_plane, pts_rig[sel])
+            # the finite points outside the occluder (pts_all is NaN where a point is not finite)
+            plane = self._stage(
+                "ground", flags, fit_ground_plane, pts_all, select=None if occ is None else ~occ
+            )
             if plane is None and pts_lidar.shape[0]:
                 flags.append("no_ground_plane")
         stage_ms["ground"] += _ms(t0)
