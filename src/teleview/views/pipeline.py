@@ -241,6 +241,8 @@ class ViewPipeline:
         self._dense: dict[str, tuple[tuple, np.ndarray]] = {}
         #: novel view -> its splat cache (views.novel.splat_camera)
         self._splats: dict[str, dict] = {}
+        #: camera -> its frame at depth resolution, made this frame by the scan work's completion
+        self._fresh_smalls: dict[str, np.ndarray] = {}
         self._pool = None
         self.frames_processed = 0
         self.errors: dict[str, int] = {}
@@ -376,9 +378,10 @@ class ViewPipeline:
             )  # kept for the scan: read-only, so its geometry is cached by identity
         return mask_a, _ms(t0)
 
-    def _camera_work(self, name, pts_lidar, times, occ, occ_pts, plane, cur, flags):
+    def _camera_work(self, name, pts_lidar, times, occ, occ_pts, plane, cur, flags, image=None):
         """One camera's share of the scan work: projection, pierce-through removal, ground seeds, occluder mask
-        at depth resolution. Returns (sparse depth or None, mask or None, counts, ms per stage, points removed)."""
+        at depth resolution, and with ``image`` (the frame the scan arrived with) the depth completion. Returns
+        (sparse depth or None, mask or None, counts, ms per stage, points removed, (small frame, dense) or None)."""
         rig, en, dcam = self.rig, self.enabled, self._depth_cams[name]
         counts: dict[str, int] = {}
         ms = {"project": 0.0, "pierce": 0.0, "ground": 0.0, "occluder": 0.0}
@@ -390,7 +393,7 @@ class ViewPipeline:
         proj = self._stage("project", flags, project_scan, use, dcam, self._camera_from_lidar[name], tt)
         ms["project"] += _ms(t0)
         if proj is None:
-            return None, None, counts, ms, 0
+            return None, None, counts, ms, 0, None
         counts[f"{name}_projected"] = proj.n_pixels
         counts[f"{name}_behind"] = proj.n_behind
         if proj.no_overlap and cur is not None and pts_lidar.shape[0]:
@@ -438,9 +441,15 @@ class ViewPipeline:
                 rig.occluders,
             )
             ms["occluder"] += _ms(t0)
-        return sparse, mask, counts, ms, removed
+        completed = None
+        if image is not None:
+            t0 = time.perf_counter()
+            ignore = mask if name == self.camera_a else None
+            completed = self._stage("complete", flags, self._complete_one, name, image, sparse, ignore, True)
+            ms["complete"] = _ms(t0)
+        return sparse, mask, counts, ms, removed, completed
 
-    def _scan_work(self, cur: Scan | None, stage_ms: dict[str, float]) -> dict:
+    def _scan_work(self, cur: Scan | None, stage_ms: dict[str, float], images: Mapping | None = None) -> dict:
         """Everything that depends on the scan only (not on the frames): done once per scan and kept.
 
         Rig-frame points, the occluder's points and masks, the ground plane, and per camera the projected,
@@ -493,11 +502,17 @@ class ViewPipeline:
 
         sparse_by_cam: dict[str, np.ndarray] = {}
         masks_small: dict[str, np.ndarray] = {}
-        # per camera (in parallel threads: the kernels release the GIL), and camera A's full-size occluder mask
+        # per camera (in parallel threads: the kernels release the GIL), and camera A's full-size occluder mask;
+        # each camera's depth is completed in the same job, guided by the frame the scan arrived with
+        guides = {} if images is None or self.config.depth_per_frame else images
         jobs = {
-            name: (self._camera_work, (name, pts_lidar, times, occ, occ_pts, plane, cur, flags))
+            name: (
+                self._camera_work,
+                (name, pts_lidar, times, occ, occ_pts, plane, cur, flags, guides.get(name)),
+            )
             for name in rig.cameras
         }
+        self._fresh_smalls = {}
         if counts["occluder_points"]:
             jobs[None] = (self._mask_a, (occ_pts, flags))
         done = self._stage_many("scan", flags, jobs)
@@ -509,8 +524,12 @@ class ViewPipeline:
         for name in rig.cameras:
             if name not in done:
                 continue
-            sparse, mask, cam_counts, ms, removed = done[name]
+            sparse, mask, cam_counts, ms, removed, completed = done[name]
             counts.update(cam_counts)
+            if completed is not None:
+                self._fresh_smalls[name], dense = completed
+                if dense is not None:
+                    self._dense[name] = (key, dense)
             removed_total += removed
             for stage, v in ms.items():
                 per_stage.setdefault(stage, []).append(v)
@@ -625,7 +644,8 @@ class ViewPipeline:
         if cur is not None and frame_ns is not None and frame_ns - cur.capture_ns > cfg.max_scan_age_ms * 1e6:
             flags.append(f"stale_scan: {(frame_ns - cur.capture_ns) / 1e6:.0f} ms old")
         # 2-3. projection, pierce-through removal, ground seeds, occluder masks: once per scan
-        work = self._scan_work(cur, stage_ms)
+        self._fresh_smalls = {}
+        work = self._scan_work(cur, stage_ms, images)
         counts.update(work["counts"])
         flags.extend(work["flags"])
         masks_small: dict[str, np.ndarray] = work["masks_small"]
@@ -644,7 +664,9 @@ class ViewPipeline:
             kept = self._dense.get(name)
             if not cfg.depth_per_frame and kept is not None and kept[0] == key:
                 depths[name] = kept[1]
-                if not (name == self.camera_a and work["mask_a"] is not None):
+                if name in self._fresh_smalls:  # completed by the scan work just now
+                    smalls[name] = self._fresh_smalls[name]
+                elif not (name == self.camera_a and work["mask_a"] is not None):
                     # (camera A's novel-view source is its refilled frame, resized after the occluder stage)
                     jobs[name] = (self._small, (name, img))
                 continue
