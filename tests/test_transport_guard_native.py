@@ -8,26 +8,17 @@ from __future__ import annotations
 
 import random
 import socket
-import struct
 import time
 
 import pytest
 
 pytest.importorskip("gi")
 
+from test_transport_guard import _Pad, rtp  # noqa: E402  (the hand-built RFC 3550 packets)
+
 from teleview.transport.gst import NATIVE_DIR, element_available, init  # noqa: E402
 from teleview.transport.guard import REASONS, NativeRtpGuard, RtpGuard  # noqa: E402
 from teleview.transport.pipelines import Link, receiver_src_desc  # noqa: E402
-
-
-def rtp(pt=96, ssrc=0x11223344, seq=1, cc=0, payload=b"\x00" * 20) -> bytes:
-    # RFC 3550 5.1: byte 0 V=2 (0b10), P=0, X=0, CC; byte 1 M=0, PT; then seq, timestamp, SSRC (big-endian)
-    return bytes([0x80 | cc, pt]) + struct.pack(">HII", seq, 1000, ssrc) + b"\x00" * (4 * cc) + payload
-
-
-class _Pad:
-    def add_probe(self, *_a):
-        pass
 
 
 def test_native_gate_is_built_by_make_setup():

@@ -70,13 +70,21 @@ def fit_ground_plane(
     )
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _usable(p, use, i, z_max):
+    """Row i is selected, finite, and below ``z_max``."""
+    return (
+        use[i] and np.isfinite(p[i, 0]) and np.isfinite(p[i, 1]) and np.isfinite(p[i, 2]) and p[i, 2] < z_max
+    )
+
+
 @njit(cache=True, nogil=True)
 def _usable_heights(p, use):
     """z of the selected rows whose three coordinates are finite, in row order."""
     n = 0
     z = np.empty(p.shape[0])
     for i in range(p.shape[0]):
-        if use[i] and np.isfinite(p[i, 0]) and np.isfinite(p[i, 1]) and np.isfinite(p[i, 2]):
+        if _usable(p, use, i, np.inf):
             z[n] = p[i, 2]
             n += 1
     return z[:n]
@@ -85,26 +93,15 @@ def _usable_heights(p, use):
 @njit(cache=True, nogil=True)
 def _rows_below(p, use, z_max):
     """The selected, finite rows with z below ``z_max``, in row order ((M, 3) float64)."""
+    keep = np.zeros(p.shape[0], np.bool_)
     n = 0
     for i in range(p.shape[0]):
-        if (
-            use[i]
-            and np.isfinite(p[i, 0])
-            and np.isfinite(p[i, 1])
-            and np.isfinite(p[i, 2])
-            and p[i, 2] < z_max
-        ):
-            n += 1
+        keep[i] = _usable(p, use, i, z_max)
+        n += keep[i]
     out = np.empty((n, 3))
     k = 0
     for i in range(p.shape[0]):
-        if (
-            use[i]
-            and np.isfinite(p[i, 0])
-            and np.isfinite(p[i, 1])
-            and np.isfinite(p[i, 2])
-            and p[i, 2] < z_max
-        ):
+        if keep[i]:
             out[k, 0] = p[i, 0]
             out[k, 1] = p[i, 1]
             out[k, 2] = p[i, 2]
@@ -277,29 +274,15 @@ def seed_ground(
     d_cam = float(n @ rig_from_cam[:3, 3] + plane.offset)
     if d_cam <= 0:  # camera below the ground plane: nothing sensible to seed
         return 0
-    if agree_rel <= 0:
-        return int(
-            _seed_below(
-                sparse,
-                grid,
-                n_cam.astype(np.float64),
-                d_cam,
-                int(stride_px[0]),
-                int(stride_px[1]),
-                int(margin_px),
-                float(max_depth_m),
-            )
-        )
-    return int(
-        _seed(
-            sparse,
-            grid,
-            n_cam.astype(np.float64),
-            d_cam,
-            int(stride_px[0]),
-            int(stride_px[1]),
-            int(margin_px),
-            float(max_depth_m),
-            float(agree_rel),
-        )
+    args = (
+        sparse,
+        grid,
+        n_cam.astype(np.float64),
+        d_cam,
+        int(stride_px[0]),
+        int(stride_px[1]),
+        int(margin_px),
+        float(max_depth_m),
     )
+    # without the between-samples rule the row-major fast path gives the same seeds
+    return int(_seed_below(*args) if agree_rel <= 0 else _seed(*args, float(agree_rel)))
