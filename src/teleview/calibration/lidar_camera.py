@@ -160,19 +160,7 @@ def image_edge_field(image: np.ndarray, sigma_px: float = 3.0, edge_fraction: fl
 
     Strong edges are Canny edges whose gradient is in the top ``edge_fraction`` of the image's pixels, so that
     texture does not fill the map."""
-    import cv2
-
-    g = np.asarray(image)
-    if g.ndim == 3:
-        g = cv2.cvtColor(g, cv2.COLOR_RGB2GRAY)
-    g = cv2.GaussianBlur(g, (0, 0), 1.0)
-    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-    mag = np.hypot(gx, gy)
-    hi = float(np.quantile(mag, 1 - edge_fraction))
-    edges = cv2.Canny(g, hi / 2, hi, L2gradient=True)
-    dist = cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
-    return np.exp(-dist / sigma_px).astype(np.float32)
+    return np.exp(-image_edge_distance(image, edge_fraction) / sigma_px).astype(np.float32)
 
 
 @dataclass

@@ -340,8 +340,8 @@ class ViewPipeline:
     ):
         """(frame at depth resolution, dense depth) of one camera; ``threaded``: the cameras already run in
         parallel, so the completion itself stays in one thread."""
-        cfg, dcam = self.config, self._depth_cams[name]
-        small = resize_to(img, dcam.height, dcam.width)
+        cfg = self.config
+        small = self._small(name, img)
         ccfg = cfg.completion_config
         if threaded and ccfg.threads != 1:
             ccfg = replace(ccfg, threads=1)
@@ -512,7 +512,6 @@ class ViewPipeline:
             )
             for name in rig.cameras
         }
-        self._fresh_smalls = {}
         if counts["occluder_points"]:
             jobs[None] = (self._mask_a, (occ_pts, flags))
         done = self._stage_many("scan", flags, jobs)
