@@ -8,7 +8,8 @@
 - uncertainty: predicted projection uncertainty of the rig-constrained dolly solve against the spread of 20 noisy
   repeats;
 - lidar: the targetless edge refinement on the two KITTI object frames, jointly, from 8 fixed 5 cm / 1 degree
-  perturbations split equally over the axes and from 6 random-direction ones.
+  perturbations split equally over the axes and from 6 random-direction ones, and the edge-offset profile;
+- lidar_synthetic: the same refinement on the synthetic street against exact truth, thin and wide beam.
 
     python benchmarks/bench_calib.py [--data ../shared/data] [--skip-lidar | --lidar-only | --stereo-only]
         -> results/calib.json
@@ -288,12 +289,76 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
                 rotation_from_rvec(a / np.linalg.norm(a) * np.radians(1.0)), d / np.linalg.norm(d) * 0.05
             )
         )
+    from teleview.calibration.lidar_camera import profile_edge_offset
+
+    start = equal_axis_perturbations(8, seed=7)[0] @ ref
+    best, est, _, rows = profile_edge_offset(frames, start)
+    et, er = pose_errors_by_axis(est, ref)
     return {
         "frames": ["object/000000", "object/000001"],
         "equal_axis": run(equal_axis_perturbations(8, seed=7)),
         "random_direction": run(random_direction),
         "truth_score": refine_truth_score(frames, ref),
+        "edge_offset_profile": {
+            "start": "equal_axis[0]",
+            "best_offset": best,
+            "end_axis_cm": (et * 100).tolist(),
+            "end_cm": float(np.linalg.norm(et) * 100),
+            "end_deg": float(np.linalg.norm(er)),
+            "rows": rows,
+        },
     }
+
+
+def bench_edge_scene() -> dict:
+    """The refinement against exact truth on the synthetic street (teleview.calibration.edge_scene, scenes 0-3):
+    per beam (thin, and 1.5 mrad half-width = 0.48 of the 0.18 degree step) and edge offset (0, 0.5, the model's
+    0.5 - b / step), the errors from 4 equal-axis starts; and the offset the cost profile picks."""
+    from teleview.calibration.edge_scene import KITTI_LIKE_CAMERA_FROM_LIDAR as truth
+    from teleview.calibration.edge_scene import edge_scene, render_edge_frame
+    from teleview.calibration.lidar_camera import (
+        equal_axis_perturbations,
+        pose_errors_by_axis,
+        profile_edge_offset,
+        refine_lidar_by_edges,
+    )
+
+    out = {}
+    for name, b in (("thin", 0.0), ("wide_1.5mrad", 1.5e-3)):
+        frames = [render_edge_frame(edge_scene(s), seed=100 + s, beam_halfwidth_rad=b) for s in range(4)]
+        model = 0.5 - b / np.radians(0.18)
+        cases = {}
+        for label, off in (("0", 0.0), ("0.5", 0.5), ("model", model)):
+            ends = []
+            for p in equal_axis_perturbations(4, seed=7):
+                est, _ = refine_lidar_by_edges(frames, p @ truth, edge_offset=off)
+                et, er = pose_errors_by_axis(est, truth)
+                ends.append(
+                    {
+                        "axis_cm": (et * 100).tolist(),
+                        "cm": float(np.linalg.norm(et) * 100),
+                        "deg": float(np.linalg.norm(er)),
+                    }
+                )
+            cases[label] = {
+                "offset": off,
+                "max_cm": max(e["cm"] for e in ends),
+                "max_deg": max(e["deg"] for e in ends),
+                "ends": ends,
+            }
+        best, est, _, rows = profile_edge_offset(frames, equal_axis_perturbations(1, seed=7)[0] @ truth)
+        et, _ = pose_errors_by_axis(est, truth)
+        cases["profile"] = {
+            "model_offset": model,
+            "best_offset": best,
+            "end_cm": float(np.linalg.norm(et) * 100),
+            "rows": rows,
+        }
+        out[name] = cases
+        print(
+            name, {k: round(v.get("max_cm", v.get("end_cm")), 2) for k, v in cases.items()}, "profile", best
+        )
+    return out
 
 
 def refine_truth_score(frames, ref) -> float:
@@ -332,6 +397,7 @@ def main() -> None:
         if args.lidar_only:
             payload["lidar"] = bench_lidar(args.data, args.lidar_trials)
             payload["lidar"]["environment"] = env
+            payload["lidar_synthetic"] = bench_edge_scene()
             print(
                 "lidar",
                 {
@@ -349,6 +415,7 @@ def main() -> None:
     print("dolly", payload["dolly"]["ratios_free_over_rig"], payload["dolly"]["uncertainty_vs_monte_carlo"])
     if not args.skip_lidar:
         payload["lidar"] = bench_lidar(args.data, args.lidar_trials)
+        payload["lidar_synthetic"] = bench_edge_scene()
         print(
             "lidar", payload["lidar"]["equal_axis"]["met_in"], payload["lidar"]["random_direction"]["met_in"]
         )

@@ -25,12 +25,14 @@ __all__ = [
     "fit_plane_ransac",
     "board_plane_in_camera",
     "calibrate_lidar_from_planes",
+    "scan_rings",
     "lidar_depth_edges",
     "image_edge_field",
     "image_edge_distance",
     "EdgeFrame",
     "edge_alignment_score",
     "refine_lidar_by_edges",
+    "profile_edge_offset",
     "pose_difference",
     "pose_errors_by_axis",
     "equal_axis_perturbations",
@@ -131,28 +133,59 @@ def calibrate_lidar_from_planes(
 
 
 # -- targetless: depth edges against image edges ---------------------------------------------------------------------
+def scan_rings(points_in_lidar: np.ndarray, cut_azimuth_rad: float = 0.0) -> np.ndarray:
+    """Ring index (N,) int64 from 1 of each point of a spinning lidar scan stored ring after ring, each ring one
+    sweep cut at ``cut_azimuth_rad`` (KITTI's Velodyne order: rings from the top laser down, cut straight ahead,
+    where the cameras are triggered; a ring's first returns may lie well past the cut where the beam saw nothing).
+
+    A new ring starts where the sweep passes the cut azimuth; the sweep's sense (clockwise or not) is the sign of
+    the median step between points. Consecutive points of one ring are azimuth neighbours; the last point of a
+    ring and the first of the next are not, though their azimuths may differ by less than one step."""
+    p = np.asarray(points_in_lidar, dtype=np.float64)
+    if len(p) < 2:
+        return np.ones(len(p), dtype=np.int64)
+    az = np.arctan2(p[:, 1], p[:, 0])
+    step = np.angle(np.exp(1j * np.diff(az)))
+    sense = 1.0 if np.median(step) >= 0 else -1.0
+    swept = np.mod(sense * (az - cut_azimuth_rad), 2 * np.pi)  # azimuth swept since the cut
+    return np.cumsum(np.concatenate([[True], np.diff(swept) < -np.pi])).astype(np.int64)
+
+
 def lidar_depth_edges(
-    points_in_lidar: np.ndarray, min_jump_m: float = 0.5, min_range_m: float = 2.0, near_m: float = 8.0
+    points_in_lidar: np.ndarray,
+    min_jump_m: float = 0.5,
+    min_range_m: float = 2.0,
+    near_m: float = 8.0,
+    edge_offset: float = 0.0,
 ):
     """Depth-discontinuity points of a spinning lidar scan (Levinson and Thrun's edge measure).
 
-    The scan is split into rings where the azimuth wraps (KITTI's Velodyne order); along each ring a point whose
-    range is ``min_jump_m`` shorter than a neighbour's is the near side of an edge. Returns (points (M, 3), weights
-    (M,) = sqrt of the jump in metres, scaled down by ``near_m / range`` beyond ``near_m``: near edges are the ones
-    that tell translation from rotation, so they count more)."""
+    The scan is split into rings (:func:`scan_rings`); along each ring a point whose range is ``min_jump_m``
+    shorter than a neighbour's is the near side of an edge. The object's true edge lies somewhere in the gap
+    between that point's ray and the far neighbour's: ``edge_offset`` places the edge point that fraction of the
+    way across the gap, at the near point's range. 0 keeps the near point (Levinson and Thrun); 0.5 is unbiased
+    for a thin beam; a beam of angular half-width b widens near silhouettes by b, so that 0.5 - b / step is
+    unbiased (a negative offset moves the point into the object). Returns (points (M, 3), weights (M,) = sqrt of
+    the jump in metres, scaled down by ``near_m / range`` beyond ``near_m``: near edges are the ones that tell
+    translation from rotation, so they count more)."""
     p = np.asarray(points_in_lidar, dtype=np.float64)[:, :3]
     rng_m = np.linalg.norm(p[:, :2], axis=1)
-    az = np.arctan2(p[:, 1], p[:, 0])
-    # a new ring starts where the azimuth jumps back by more than pi
-    ring_start = np.concatenate([[True], np.diff(az) > np.pi])
-    ring = np.cumsum(ring_start)
+    ring = scan_rings(p)
     prev_r = np.concatenate([[np.inf], rng_m[:-1]])
     next_r = np.concatenate([rng_m[1:], [np.inf]])
     same_prev = np.concatenate([[False], ring[1:] == ring[:-1]])
     same_next = np.concatenate([ring[:-1] == ring[1:], [False]])
-    jump = np.maximum(np.where(same_prev, prev_r - rng_m, 0), np.where(same_next, next_r - rng_m, 0))
-    keep = (jump > min_jump_m) & (rng_m > min_range_m)
-    return p[keep], np.sqrt(jump[keep]) * np.minimum(1.0, near_m / rng_m[keep])
+    jump_prev = np.where(same_prev, prev_r - rng_m, 0)
+    jump_next = np.where(same_next, next_r - rng_m, 0)
+    jump = np.maximum(jump_prev, jump_next)
+    idx = np.nonzero((jump > min_jump_m) & (rng_m > min_range_m))[0]
+    weights = np.sqrt(jump[idx]) * np.minimum(1.0, near_m / rng_m[idx])
+    near = p[idx]
+    if edge_offset != 0.0:
+        far = p[np.where(jump_prev[idx] > jump_next[idx], idx - 1, idx + 1)]
+        far_ray_at_near_range = far * (np.linalg.norm(near, axis=1) / np.linalg.norm(far, axis=1))[:, None]
+        near = near + edge_offset * (far_ray_at_near_range - near)
+    return near, weights
 
 
 def image_edge_field(image: np.ndarray, sigma_px: float = 3.0, edge_fraction: float = 0.06) -> np.ndarray:
@@ -322,6 +355,7 @@ def refine_lidar_by_edges(
     schedule: tuple[tuple[float, tuple[int, ...]], ...] = DEFAULT_SCHEDULE,
     min_jump_m: float = 0.5,
     edge_fraction: float = 0.06,
+    edge_offset: float = 0.0,
     max_rotation_deg: float = 3.0,
     max_translation_m: float = 0.2,
 ) -> tuple[np.ndarray, dict]:
@@ -333,13 +367,14 @@ def refine_lidar_by_edges(
     ``schedule``, each (scale of the edge-distance map in px, parameters refined): by default the rotation alone
     on 8 then 4 px maps, the translation alone on 4 px, then everything on 2 and 1 px, each stage by damped
     Gauss-Newton with analytic derivatives of the distance map. The correction is held within
-    ``max_rotation_deg`` and ``max_translation_m`` per axis.
+    ``max_rotation_deg`` and ``max_translation_m`` per axis. ``edge_offset`` places the lidar edge points as
+    :func:`lidar_depth_edges` does; :func:`profile_edge_offset` estimates it from the frames themselves.
 
     Returns (camera_from_lidar, info: the edge-alignment scores of :func:`edge_alignment_score` before and after
     on a 1.5 px map, the cost at each stage, the correction (rad, m))."""
     if not frames:
         raise ValueError("the targetless refinement needs at least one frame (image and scan)")
-    edges = [lidar_depth_edges(f.points_in_lidar, min_jump_m) for f in frames]
+    edges = [lidar_depth_edges(f.points_in_lidar, min_jump_m, edge_offset=edge_offset) for f in frames]
     if sum(len(p) for p, _ in edges) < 100:
         raise ValueError(
             "too few lidar depth edges in the scans (need 100 or more) for the targetless refinement"
@@ -359,6 +394,39 @@ def refine_lidar_by_edges(
     info["final_score"] = edge_alignment_score(est, frames, closeness, edges)
     info["correction_rad_m"] = x.tolist()
     return est, info
+
+
+def profile_edge_offset(
+    frames: list[EdgeFrame],
+    initial_camera_from_lidar: np.ndarray,
+    offsets=tuple(np.arange(-0.5, 0.751, 0.125)),
+    progress=None,
+    **refine_kw,
+) -> tuple[float, np.ndarray, dict, list[dict]]:
+    """Estimate the lidar's edge offset (see :func:`lidar_depth_edges`) with the extrinsics: refine once per
+    candidate offset and keep the one whose final alignment cost (on the finest map) is lowest. Every candidate
+    scores the same edge points with the same weights, only placed differently, so the costs compare.
+
+    ``progress``, if given, is called with each finished candidate's row. Returns (best offset,
+    camera_from_lidar refined with it, its info, rows: {offset, cost, correction_rad_m} per candidate)."""
+    rows, best = [], None
+    for off in offsets:
+        est, info = refine_lidar_by_edges(
+            frames, initial_camera_from_lidar, edge_offset=float(off), **refine_kw
+        )
+        row = {
+            "offset": float(off),
+            "cost": float(info["stages"][-1]["cost"]),
+            "correction_rad_m": info["correction_rad_m"],
+        }
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+        if best is None or row["cost"] < best[0]["cost"]:
+            best = (row, est, info)
+    if best is None:
+        raise ValueError("profile_edge_offset needs at least one candidate offset")
+    return best[0]["offset"], best[1], best[2], rows
 
 
 def pose_errors_by_axis(estimate: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,129 @@
+"""The targetless camera-lidar refinement against exact truth: a synthetic street (teleview.calibration.edge_scene)
+seen by a KITTI-like camera and a 64-ring lidar, with a thin beam and with a wide one. Oracles: the simulator's
+camera_from_lidar and its lidar geometry (64 lasers, each ring one elevation), and the edge-offset model of
+``lidar_depth_edges`` (the true edge lies, on average, 0.5 - b / step of the way from the near ray to the far one)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teleview.calibration.edge_scene import KITTI_LIKE_CAMERA_FROM_LIDAR, edge_scene, render_edge_frame
+from teleview.calibration.lidar_camera import (
+    equal_axis_perturbations,
+    lidar_depth_edges,
+    pose_errors_by_axis,
+    profile_edge_offset,
+    refine_lidar_by_edges,
+    scan_rings,
+)
+
+STEP_RAD = np.radians(0.18)  # the simulated lidar's azimuth step
+WIDE_BEAM_RAD = (
+    1.5e-3  # beam half-width of the wide-beam street: 0.48 of a step, so the model's offset is 0.02
+)
+SCENES = (0, 1, 2, 3)
+
+
+@pytest.fixture(scope="module")
+def thin_beam():
+    return [render_edge_frame(edge_scene(s), seed=100 + s) for s in SCENES]
+
+
+@pytest.fixture(scope="module")
+def wide_beam():
+    return [render_edge_frame(edge_scene(s), seed=100 + s, beam_halfwidth_rad=WIDE_BEAM_RAD) for s in SCENES]
+
+
+def _elevation(p):
+    return np.arctan2(p[:, 2], np.linalg.norm(p[:, :2], axis=1))
+
+
+def test_scan_rings_split_the_sweeps_of_a_kitti_ordered_scan(thin_beam):
+    """Each ring is one laser: 64 rings, each of a single elevation (the simulator casts every ring at one), in
+    either sweep sense; the old split (azimuth jumping back by more than pi) found no ring boundary at all in
+    this order, so the last point of a ring and the first of the next counted as neighbours."""
+    pts = thin_beam[0].points_in_lidar
+    for p in (pts, pts * np.array([1.0, -1.0, 1.0, 1.0])):  # the mirror image sweeps clockwise
+        ring = scan_rings(p)
+        assert ring.min() == 1 and ring.max() == 64
+        el = _elevation(p)
+        for k in range(1, 65):
+            assert np.ptp(el[ring == k]) < 1e-9, k
+        assert np.all(np.diff([np.median(el[ring == k]) for k in range(1, 65)]) < 0)  # top laser first
+    az = np.arctan2(pts[:, 1], pts[:, 0])
+    assert not np.any(np.diff(az) > np.pi)  # what the old split looked for
+
+
+@pytest.mark.data
+def test_scan_rings_on_real_kitti_scans(data_dir):
+    """KITTI's HDL-64E has 64 lasers; its scans come ring after ring from the top laser down (elevations +2 to
+    -24.8 degrees in the sensor's specification)."""
+    for stem in ("000000", "000001"):
+        p = np.fromfile(data_dir / "kitti" / "object" / "velodyne" / f"{stem}.bin", np.float32).reshape(-1, 4)
+        ring = scan_rings(p[:, :3].astype(np.float64))
+        assert ring.max() == 64
+        med = np.degrees([np.median(_elevation(p[ring == k])) for k in range(1, 65)])
+        assert np.all(np.diff(med) < 0) and 1.5 < med[0] < 3.5 and -25 < med[-1] < -22.5
+
+
+def _ends(frames, offset):
+    out = []
+    for p in equal_axis_perturbations(4, seed=7):
+        est, _ = refine_lidar_by_edges(frames, p @ KITTI_LIKE_CAMERA_FROM_LIDAR, edge_offset=offset)
+        et, er = pose_errors_by_axis(est, KITTI_LIKE_CAMERA_FROM_LIDAR)
+        out.append(np.concatenate([et * 100, er]))
+    return np.array(out)
+
+
+@pytest.mark.slow
+def test_thin_beam_edges_are_unbiased_halfway_across_the_gap(thin_beam):
+    """With a thin beam the true edge lies anywhere between the near ray and the far one: halfway across (offset
+    0.5) the refinement lands within 1.2 cm and 0.1 degree of the truth from 5 cm / 1 degree starts, while the near
+    points themselves (offset 0) narrow every silhouette by half a step and pull the lidar forward by over 1.5 cm
+    (measured: 0.9 cm against z -2.3 to -2.7 cm)."""
+    half = _ends(thin_beam, 0.5)
+    assert np.all(np.linalg.norm(half[:, :3], axis=1) < 1.2)
+    assert np.all(np.linalg.norm(half[:, 3:], axis=1) < 0.1)
+    near = _ends(thin_beam, 0.0)
+    assert np.all(near[:, 2] < -1.5)
+
+
+@pytest.mark.slow
+def test_wide_beam_edges_are_unbiased_at_the_near_point(wide_beam):
+    """A beam half a step wide widens each near silhouette by half a step, which cancels the half step the near
+    point sits inside it: offset 0.5 - b / step = 0.02, and the near points land within 1 cm and 0.1 degree
+    (measured 0.6 cm); the thin-beam offset 0.5 now pushes the lidar back by over 1.5 cm."""
+    near = _ends(wide_beam, 0.0)
+    assert np.all(np.linalg.norm(near[:, :3], axis=1) < 1.0)
+    assert np.all(np.linalg.norm(near[:, 3:], axis=1) < 0.1)
+    half = _ends(wide_beam, 0.5)
+    assert np.all(half[:, 2] > 1.5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("beam", "expected"), [("thin", 0.5), ("wide", 0.5 - WIDE_BEAM_RAD / STEP_RAD)])
+def test_profile_finds_the_beams_edge_offset(beam, expected, thin_beam, wide_beam):
+    """Profiling the alignment cost over the edge offset finds the model's offset for each beam within one grid
+    step (0.125): 0.5 for the thin beam, 0.02 for the wide one."""
+    frames = thin_beam if beam == "thin" else wide_beam
+    start = equal_axis_perturbations(1, seed=7)[0] @ KITTI_LIKE_CAMERA_FROM_LIDAR
+    seen = []
+    best, est, _, rows = profile_edge_offset(frames, start, progress=seen.append)
+    assert abs(best - expected) <= 0.125
+    assert seen == rows and len(rows) == 11
+    assert min(r["cost"] for r in rows) == next(r["cost"] for r in rows if r["offset"] == best)
+    et, _ = pose_errors_by_axis(est, KITTI_LIKE_CAMERA_FROM_LIDAR)
+    assert np.linalg.norm(et) < 0.012
+
+
+def test_edge_offset_moves_edge_points_across_the_gap(thin_beam):
+    """Offset 1 puts each edge point on the far neighbour's ray at the near point's range (geometry by hand)."""
+    pts = thin_beam[0].points_in_lidar
+    near, w0 = lidar_depth_edges(pts)
+    far, w1 = lidar_depth_edges(pts, edge_offset=1.0)
+    assert np.array_equal(w0, w1) and len(near) > 100
+    assert np.allclose(np.linalg.norm(far, axis=1), np.linalg.norm(near, axis=1))
+    # the moved point's azimuth is one step (0.18 degrees) from the near point's
+    daz = np.angle(np.exp(1j * (np.arctan2(far[:, 1], far[:, 0]) - np.arctan2(near[:, 1], near[:, 0]))))
+    assert np.allclose(np.abs(daz), STEP_RAD, atol=1e-9)
