@@ -123,6 +123,56 @@ def test_calib_lidar_mismatched_inputs(tmp_path):
     assert "1 --image but 2 --scan" in res.output
 
 
+def _kitti_lidar_args(data_dir, *extra):
+    root = data_dir / "kitti" / "object"
+    return [
+        "calib",
+        "lidar",
+        str(root / "calib" / "000000.txt"),
+        "--image",
+        str(root / "image_2" / "000000.png"),
+        "--scan",
+        str(root / "velodyne" / "000000.bin"),
+        "--camera",
+        "cam2",
+        "--lidar",
+        "velodyne",
+        *extra,
+    ]
+
+
+@pytest.mark.data
+def test_calib_lidar_on_a_kitti_frame_writes_what_the_library_refines(data_dir, tmp_path):
+    """`teleview calib lidar` on KITTI frame 000000 (its own calib file as the rig) with the edge-offset profile:
+    it prints the profile, and the rig it writes holds the pose that profile_edge_offset gives on the same frame
+    (the oracle: the library called directly, on the image and scan read independently here)."""
+    import cv2
+
+    from teleview.calibration.lidar_camera import EdgeFrame, profile_edge_offset
+    from teleview.rig.load import load_rig
+
+    out = tmp_path / "rig.toml"
+    res = runner.invoke(app, _kitti_lidar_args(data_dir, "--edge-offset", "profile", "--out", str(out)))
+    assert res.exit_code == 0, res.output
+    assert "edge-offset profile" in res.output and "edge offset" in res.output.splitlines()[-2]
+    root = data_dir / "kitti" / "object"
+    rig = load_rig(root / "calib" / "000000.txt")
+    img = cv2.cvtColor(cv2.imread(str(root / "image_2" / "000000.png")), cv2.COLOR_BGR2RGB)
+    pts = np.fromfile(root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+    start = rig.camera_from_lidar("cam2", "velodyne")
+    best, est, _, _ = profile_edge_offset([EdgeFrame(rig.camera("cam2"), img, pts)], start)
+    assert f"(edge offset {best:g})" in res.output
+    written = load_rig(out)
+    assert np.allclose(written.camera_from_lidar("cam2", "velodyne"), est, atol=1e-9)
+    assert not np.allclose(est, start, atol=1e-4)  # it did move
+
+
+def test_calib_lidar_rejects_a_bad_edge_offset(data_dir):
+    res = runner.invoke(app, _kitti_lidar_args(data_dir, "--edge-offset", "half"))
+    assert res.exit_code == 1
+    assert "--edge-offset 'half'" in res.output
+
+
 def _truth_rig(tmp_path, shift_m=0.0):
     """The simulated dolly's exact cameras as a rig of 15 views; optionally camera 1 at position 2 moved up."""
     from teleview.calibration.simulate import DollyConfig, simulate_dolly

@@ -314,20 +314,40 @@ def lidar(
     camera: str = typer.Option(..., "--camera", help="Camera name in the rig."),
     lidar_name: str = typer.Option(..., "--lidar", help="Lidar name in the rig."),
     out: Path | None = typer.Option(None, "--out", help="Write the rig with the refined lidar pose here."),
+    edge_offset: str = typer.Option(
+        "0",
+        "--edge-offset",
+        help="Where the true edge sits in the gap between a lidar edge's near ray and far ray, as a fraction of "
+        "the gap: 0 = the near point (Levinson and Thrun), 0.5 = halfway (right for a thin beam), 0.5 - b/step "
+        "for a beam of half-width b; or 'profile' to estimate it with the extrinsics (11 refinements).",
+    ),
 ) -> None:
-    """Targetless check/refinement of camera_from_lidar: align lidar depth edges with image edges."""
+    """Targetless check/refinement of camera_from_lidar: align lidar depth edges with image edges.
+
+    Prints the edge-alignment score before and after and the correction; with --edge-offset profile, the
+    alignment cost of each candidate offset (the lowest is used)."""
     import dataclasses
 
     import cv2
     import numpy as np
 
-    from teleview.calibration.lidar_camera import EdgeFrame, pose_difference, refine_lidar_by_edges
-    from teleview.geometry import invert
+    from teleview.calibration.lidar_camera import (
+        EdgeFrame,
+        pose_difference,
+        profile_edge_offset,
+        refine_lidar_by_edges,
+    )
     from teleview.rig.load import load_rig
     from teleview.rig.model import RigError
 
     if len(image) != len(scan):
         _fail(f"{len(image)} --image but {len(scan)} --scan: give one image per scan")
+    offset: float | None = None
+    if edge_offset != "profile":
+        try:
+            offset = float(edge_offset)
+        except ValueError:
+            _fail(f"--edge-offset {edge_offset!r}: give a number (0 to 1, typically) or 'profile'")
     try:
         rig = load_rig(rig_path)
         cam = rig.camera(camera)
@@ -348,10 +368,38 @@ def lidar(
             EdgeFrame(cam, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), raw.reshape(-1, 4)[:, :3].astype(np.float64))
         )
     start = rig.camera_from_lidar(camera, lidar_name)
-    est, info = refine_lidar_by_edges(frames, start)
+    try:
+        if offset is None:
+            from rich.console import Console
+            from rich.progress import Progress
+            from rich.table import Table
+
+            with Progress(transient=True) as bar:
+                task = bar.add_task("profiling the edge offset", total=11)
+                offset, est, info, rows = profile_edge_offset(
+                    frames, start, progress=lambda _row: bar.advance(task)
+                )
+            table = Table(title="edge-offset profile (lowest cost is used)")
+            for col in ("offset", "cost", "correction cm", "correction deg"):
+                table.add_column(col, justify="right")
+            for r in rows:
+                c = np.asarray(r["correction_rad_m"])
+                mark = " *" if r["offset"] == offset else ""
+                table.add_row(
+                    f"{r['offset']:+.3f}{mark}",
+                    f"{r['cost']:.1f}",
+                    f"{np.linalg.norm(c[3:]) * 100:.2f}",
+                    f"{np.degrees(np.linalg.norm(c[:3])):.3f}",
+                )
+            Console().print(table)
+        else:
+            est, info = refine_lidar_by_edges(frames, start, edge_offset=offset)
+    except ValueError as exc:
+        _fail(str(exc))
     dt, dr = pose_difference(est, start)
     typer.echo(
-        f"edge score {info['start_score']:.4f} -> {info['final_score']:.4f}; correction {dt * 100:.2f} cm, {dr:.3f} deg"
+        f"edge score {info['start_score']:.4f} -> {info['final_score']:.4f}; correction {dt * 100:.2f} cm, "
+        f"{dr:.3f} deg (edge offset {offset:g})"
     )
     if out is not None:
         from teleview.rig.toml_io import save_rig
@@ -359,4 +407,3 @@ def lidar(
         new_lidar = dataclasses.replace(lid, rig_from_lidar=cam.world_from_camera @ est)
         save_rig(dataclasses.replace(rig, lidars={**rig.lidars, lidar_name: new_lidar}), out)
         typer.echo(f"wrote {out}")
-    del invert
