@@ -163,3 +163,19 @@ def test_refinement_rejects_no_frames_and_edgeless_scans():
     flat = np.column_stack([np.full(500, 10.0), np.linspace(-5, 5, 500), np.zeros(500)])  # one wall: no jumps
     with pytest.raises(ValueError, match="too few lidar depth edges"):
         refine_lidar_by_edges([EdgeFrame(cam, np.zeros((48, 64, 3), np.uint8), flat)], np.eye(4))
+
+
+@pytest.mark.data
+def test_a_coarse_stage_cannot_pull_the_published_calibration_away(data_dir):
+    """Started at KITTI's published extrinsics (the oracle), frame 000000 alone: the 8 px rotation stage's minimum
+    sits about 1 degree of roll off (clutter blurred into the coarse map), and before stages had to lower the
+    finest map's cost it led the refinement 26 cm away. Now that stage is dropped and the result stays within
+    5 cm and 0.3 degrees (measured 4.1 cm, 0.24 degrees: this frame's own fine optimum)."""
+    from teleview.calibration.lidar_camera import pose_difference, refine_lidar_by_edges
+
+    frames, ref = _kitti_frames(data_dir)
+    est, info = refine_lidar_by_edges(frames[:1], ref)
+    dt, dr = pose_difference(est, ref)
+    assert dt < 0.05 and dr < 0.3, (dt, dr)
+    assert info["stages"][0]["kept"] is False
+    assert info["stages"][-1]["kept"] is True

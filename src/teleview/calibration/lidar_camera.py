@@ -370,8 +370,12 @@ def refine_lidar_by_edges(
     ``max_rotation_deg`` and ``max_translation_m`` per axis. ``edge_offset`` places the lidar edge points as
     :func:`lidar_depth_edges` does; :func:`profile_edge_offset` estimates it from the frames themselves.
 
+    A stage's result is kept only if it does not raise the cost on the last stage's map, so that a coarse map
+    whose minimum sits off the fine one's cannot pull a good start away.
+
     Returns (camera_from_lidar, info: the edge-alignment scores of :func:`edge_alignment_score` before and after
-    on a 1.5 px map, the cost at each stage, the correction (rad, m))."""
+    on a 1.5 px map, each stage's cost and whether it was kept, the final cost on the last stage's map, the
+    correction (rad, m))."""
     if not frames:
         raise ValueError("the targetless refinement needs at least one frame (image and scan)")
     edges = [lidar_depth_edges(f.points_in_lidar, min_jump_m, edge_offset=edge_offset) for f in frames]
@@ -385,11 +389,21 @@ def refine_lidar_by_edges(
     bounds = np.array([np.radians(max_rotation_deg)] * 3 + [max_translation_m] * 3)
     closeness = [np.exp(-d / 1.5).astype(np.float32) for d in distances]
     info: dict = {"start_score": edge_alignment_score(t0, frames, closeness, edges), "stages": []}
+    # a stage is kept only if it does not raise the cost on the last stage's (finest) map: a coarse map's
+    # minimum can sit off the fine one's (clutter blurred in), and must not pull a good start away
+    finest = _EdgeObjective(frames, edges, distances, t0)
+    finest.set_scale(schedule[-1][0])
     x = np.zeros(6)
+    finest_cost = finest.terms(x)[0]
     for scale, axes in schedule:
         objective.set_scale(scale)
-        x, cost = _levenberg_marquardt(objective, x, axes, bounds)
-        info["stages"].append({"scale_px": scale, "axes": list(axes), "cost": cost})
+        cand, cost = _levenberg_marquardt(objective, x, axes, bounds)
+        cand_finest = finest.terms(cand)[0]
+        kept = cand_finest <= finest_cost
+        if kept:
+            x, finest_cost = cand, cand_finest
+        info["stages"].append({"scale_px": scale, "axes": list(axes), "cost": cost, "kept": bool(kept)})
+    info["cost"] = float(finest_cost)
     est = _perturb(t0, x)
     info["final_score"] = edge_alignment_score(est, frames, closeness, edges)
     info["correction_rad_m"] = x.tolist()
@@ -416,7 +430,7 @@ def profile_edge_offset(
         )
         row = {
             "offset": float(off),
-            "cost": float(info["stages"][-1]["cost"]),
+            "cost": info["cost"],
             "correction_rad_m": info["correction_rad_m"],
         }
         rows.append(row)
