@@ -294,8 +294,23 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
     start = equal_axis_perturbations(8, seed=7)[0] @ ref
     best, est, _, rows = profile_edge_offset(frames, start)
     et, er = pose_errors_by_axis(est, ref)
+    single = {}
+    for i, name in enumerate(("object/000000", "object/000001")):
+        ends = []
+        for p in [np.eye(4), *equal_axis_perturbations(8, seed=7)]:
+            e, _ = refine_lidar_by_edges(frames[i : i + 1], p @ ref)
+            et, er = pose_errors_by_axis(e, ref)
+            ends.append(
+                {
+                    "axis_cm": (et * 100).tolist(),
+                    "cm": float(np.linalg.norm(et) * 100),
+                    "deg": float(np.linalg.norm(er)),
+                }
+            )
+        single[name] = {"from_published": ends[0], "from_equal_axis": ends[1:]}
     return {
         "frames": ["object/000000", "object/000001"],
+        "single_frame": single,
         "equal_axis": run(equal_axis_perturbations(8, seed=7)),
         "random_direction": run(random_direction),
         "truth_score": refine_truth_score(frames, ref),
@@ -354,6 +369,24 @@ def bench_edge_scene() -> dict:
             "end_cm": float(np.linalg.norm(et) * 100),
             "rows": rows,
         }
+        if b == 0.0:
+            # independent captures of the same scenes (lidar phase and both sensors' noise drawn anew)
+            caps = []
+            for c in range(8):
+                again = [render_edge_frame(edge_scene(s), seed=1000 * c + s) for s in range(4)]
+                est, _ = refine_lidar_by_edges(
+                    again, equal_axis_perturbations(1, seed=7)[0] @ truth, edge_offset=0.5
+                )
+                et, er = pose_errors_by_axis(est, truth)
+                caps.append(np.concatenate([et * 100, er]))
+            caps = np.array(caps)
+            cases["captures_offset_0.5"] = {
+                "n": len(caps),
+                "mean_axis_cm": caps[:, :3].mean(0).tolist(),
+                "std_axis_cm": caps[:, :3].std(0, ddof=1).tolist(),
+                "std_axis_deg": caps[:, 3:].std(0, ddof=1).tolist(),
+                "max_cm": float(np.linalg.norm(caps[:, :3], axis=1).max()),
+            }
         out[name] = cases
         print(
             name, {k: round(v.get("max_cm", v.get("end_cm")), 2) for k, v in cases.items()}, "profile", best
