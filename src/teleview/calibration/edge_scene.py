@@ -87,12 +87,9 @@ def _cast(scene: EdgeScene, origin: np.ndarray, dirs: np.ndarray, chunk: int = 3
 def _scan(scene, rng, beam_halfwidth_rad, range_noise_m, az_step_deg=0.18):
     """(N, 4) lidar points x y z reflectance in KITTI's Velodyne order."""
     elevations = np.radians(np.linspace(2.0, -24.8, 64))
-    az = np.arange(int(round(360 / az_step_deg))) * np.radians(az_step_deg) + rng.uniform(
-        0, np.radians(az_step_deg)
-    )
-    az = np.angle(
-        np.exp(1j * az)
-    )  # a ring runs 0 .. pi, then -pi .. 0: counter-clockwise from straight ahead
+    step = np.radians(az_step_deg)
+    # a ring runs 0 .. pi, then -pi .. 0: counter-clockwise from straight ahead, at a random phase
+    az = np.angle(np.exp(1j * (np.arange(int(round(360 / az_step_deg))) * step + rng.uniform(0, step))))
     el, a = np.meshgrid(elevations, az, indexing="ij")
     el, a = el.ravel(), a.ravel()
     best = np.full(len(a), np.inf)
