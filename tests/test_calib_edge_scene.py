@@ -11,6 +11,7 @@ import pytest
 from teleview.calibration.edge_scene import KITTI_LIKE_CAMERA_FROM_LIDAR, edge_scene, render_edge_frame
 from teleview.calibration.lidar_camera import (
     equal_axis_perturbations,
+    image_edge_distance,
     lidar_depth_edges,
     pose_errors_by_axis,
     profile_edge_offset,
@@ -69,8 +70,11 @@ def test_scan_rings_on_real_kitti_scans(data_dir):
 
 def _ends(frames, offset):
     out = []
+    distances = [image_edge_distance(f.image) for f in frames]
     for p in equal_axis_perturbations(4, seed=7):
-        est, _ = refine_lidar_by_edges(frames, p @ KITTI_LIKE_CAMERA_FROM_LIDAR, edge_offset=offset)
+        est, _ = refine_lidar_by_edges(
+            frames, p @ KITTI_LIKE_CAMERA_FROM_LIDAR, edge_offset=offset, distances=distances
+        )
         et, er = pose_errors_by_axis(est, KITTI_LIKE_CAMERA_FROM_LIDAR)
         out.append(np.concatenate([et * 100, er]))
     return np.array(out)

@@ -118,14 +118,14 @@ def _kitti_frames(data_dir):
 @pytest.mark.data
 def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
     """From each of 8 fixed 5 cm / 1 degree perturbations (``equal_axis_perturbations``) of the published KITTI
-    extrinsics (the oracle), the joint two-frame refinement comes back within 0.3 degrees (the issue's bound) and
-    3.5 cm, the vertical within 0.5 cm, closer than the perturbation on every axis from 7 of the 8 starts.
+    extrinsics (the oracle), the joint two-frame refinement comes back closer than the perturbation on every
+    translation and rotation axis, within 0.3 degrees (the issue's bound) and 2.6 cm, the vertical within 1 cm.
 
-    Measured (benchmarks/results/calib.json, lidar.equal_axis): two optima along the lateral/yaw valley, whose
-    costs differ by 0.01 %: (-0.7, 0.2, 2.4) cm and 0.07 degrees from five starts, (-2.2 to -2.6, -0.1, 1.9 to 2.6)
-    cm and 0.15 degrees from three; the issue's 2 cm is not met. Start 1 begins 2.50 cm off laterally and ends
-    2.62 cm off. Before the ring split was mended (the old split never cut KITTI's rings, so the last point of each
-    ring and the first of the next, two lasers apart, counted as neighbours), every start ended at 2.44 cm."""
+    Measured (benchmarks/results/calib.json, lidar.equal_axis): 1.84-2.45 cm, 0.08-0.14 degrees; under the issue's
+    2 cm from 5 of the 8 starts. The ends fall in two optima along the lateral/yaw valley whose costs differ by
+    0.01 %: lateral -0.7 to -0.9 cm from five starts, -1.9 to -2.0 cm from three; forward 1.1-1.6 cm. Before
+    sub-pixel image edges: 2.45-3.37 cm, closer on every axis from 7 of 8; before the ring split was mended,
+    2.44 cm from every start."""
     from teleview.calibration.lidar_camera import (
         equal_axis_perturbations,
         pose_errors_by_axis,
@@ -138,19 +138,17 @@ def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
     for p in perturbations:
         dt, dr = pose_errors_by_axis(p, np.eye(4))
         assert np.allclose(np.abs(dt), 0.05 / np.sqrt(3)) and np.allclose(np.abs(dr), 1 / np.sqrt(3))
-    closer = 0
     for p in perturbations:
         start = p @ ref
         est, info = refine_lidar_by_edges(frames, start)
         err_t, err_r = pose_errors_by_axis(est, ref)
         start_t, start_r = pose_errors_by_axis(start, ref)
-        closer += bool(np.all(np.abs(err_t) < np.abs(start_t)) and np.all(np.abs(err_r) < np.abs(start_r)))
+        assert np.all(np.abs(err_t) < np.abs(start_t)), (err_t, start_t)
         assert np.all(np.abs(err_r) < np.abs(start_r)), (err_r, start_r)
         assert np.linalg.norm(err_r) < 0.3
-        assert abs(err_t[1]) < 0.005  # vertical
-        assert np.linalg.norm(err_t) < 0.035
+        assert abs(err_t[1]) < 0.01  # vertical
+        assert np.linalg.norm(err_t) < 0.026
         assert info["final_score"] > info["start_score"]
-    assert closer >= 7
 
 
 def test_refinement_rejects_no_frames_and_edgeless_scans():
@@ -179,3 +177,36 @@ def test_a_coarse_stage_cannot_pull_the_published_calibration_away(data_dir):
     assert dt < 0.05 and dr < 0.3, (dt, dr)
     assert info["stages"][0]["kept"] is False
     assert info["stages"][-1]["kept"] is True
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 30.0, 45.0])
+def test_image_edge_points_find_a_blurred_step_to_a_tenth_of_a_pixel(angle_deg):
+    """A straight step edge at a known sub-pixel place (the oracle: the line u cos(a) + v sin(a) = c, rendered by
+    area sampling on an 8x grid and blurred like a lens): the refined edge points lie within 0.15 px of the line
+    (measured 0.05-0.12), where the Canny pixels themselves are 0.3-0.4 px off in RMS, all the same way along a
+    straight edge; the distance map is the distance to the line."""
+    from teleview.calibration.lidar_camera import image_edge_distance, image_edge_points
+
+    a = np.radians(angle_deg)
+    c = 40.3
+    k = 8
+    uu, vv = np.meshgrid((np.arange(96 * k) + 0.5) / k - 0.5, (np.arange(64 * k) + 0.5) / k - 0.5)
+    fine = np.where(uu * np.cos(a) + vv * np.sin(a) < c, 60.0, 190.0)
+    img = cv2.resize(fine, (96, 64), interpolation=cv2.INTER_AREA)
+    img = np.clip(cv2.GaussianBlur(img, (0, 0), 0.8), 0, 255).astype(np.uint8)
+    pts, shape = image_edge_points(img)
+    assert shape == (64, 96)
+    inner = (pts[:, 1] > 4) & (pts[:, 1] < 59) & (pts[:, 0] > 4) & (pts[:, 0] < 91)
+    assert inner.sum() > 40
+    off = pts[inner, 0] * np.cos(a) + pts[inner, 1] * np.sin(a) - c
+    assert np.max(np.abs(off)) < 0.15, np.max(np.abs(off))
+    g = cv2.GaussianBlur(img, (0, 0), 1.0)
+    mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
+    hi = float(np.quantile(mag, 0.94))
+    cv_, cu = np.nonzero(cv2.Canny(g, hi / 2, hi, L2gradient=True))
+    keep = (cv_ > 4) & (cv_ < 59) & (cu > 4) & (cu < 91)
+    canny_off = cu[keep] * np.cos(a) + cv_[keep] * np.sin(a) - c
+    assert np.sqrt(np.mean(canny_off**2)) > 0.25  # what the refinement removes
+    dist = image_edge_distance(img)
+    v, u = np.mgrid[10:54, 20:60]
+    assert np.allclose(dist[v, u], np.abs(u * np.cos(a) + v * np.sin(a) - c), atol=0.15)

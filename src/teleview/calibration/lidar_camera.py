@@ -28,6 +28,7 @@ __all__ = [
     "scan_rings",
     "lidar_depth_edges",
     "image_edge_field",
+    "image_edge_points",
     "image_edge_distance",
     "EdgeFrame",
     "edge_alignment_score",
@@ -233,9 +234,14 @@ def edge_alignment_score(camera_from_lidar: np.ndarray, frames, fields, edges) -
     return total / max(weight, 1e-12)
 
 
-def image_edge_distance(image: np.ndarray, edge_fraction: float = 0.06) -> np.ndarray:
-    """Distance in pixels to the nearest strong image edge, (H, W) float32 (strong edges as in
-    :func:`image_edge_field`)."""
+def image_edge_points(image: np.ndarray, edge_fraction: float = 0.06, with_normals: bool = False):
+    """Strong image edges at sub-pixel positions: ((M, 2) pixels (u, v), image (H, W)[, (M, 2) unit gradient
+    directions if ``with_normals``]).
+
+    Strong edges are Canny edges whose gradient is in the top ``edge_fraction`` of the image's pixels (as in
+    :func:`image_edge_field`). Each edge pixel moves along its gradient direction to the peak of the parabola
+    through the gradient magnitude at -1, 0 and +1 px (Devernay's sub-pixel Canny); pixels whose peak lies more
+    than half a pixel away are beside the ridge and dropped."""
     import cv2
 
     g = np.asarray(image)
@@ -244,9 +250,44 @@ def image_edge_distance(image: np.ndarray, edge_fraction: float = 0.06) -> np.nd
     g = cv2.GaussianBlur(g, (0, 0), 1.0)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-    hi = float(np.quantile(np.hypot(gx, gy), 1 - edge_fraction))
-    edges = cv2.Canny(g, hi / 2, hi, L2gradient=True)
-    return cv2.distanceTransform((edges == 0).astype(np.uint8), cv2.DIST_L2, 5)
+    mag = np.hypot(gx, gy)
+    hi = float(np.quantile(mag, 1 - edge_fraction))
+    v, u = np.nonzero(cv2.Canny(g, hi / 2, hi, L2gradient=True))
+    n = np.column_stack([gx[v, u], gy[v, u]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+
+    def along(sign):
+        uu = (u + sign * n[:, 0]).astype(np.float32).reshape(-1, 1)
+        vv = (v + sign * n[:, 1]).astype(np.float32).reshape(-1, 1)
+        return cv2.remap(mag, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+
+    before, here, after = along(-1.0), mag[v, u], along(1.0)
+    curvature = before - 2.0 * here + after
+    peaked = curvature < -1e-6
+    shift = np.full(len(u), np.inf)
+    shift[peaked] = 0.5 * (before[peaked] - after[peaked]) / curvature[peaked]
+    # a pixel whose peak lies beyond half a pixel is beside the ridge (Canny keeps some of those on diagonals)
+    on_ridge = np.abs(shift) <= 0.5
+    u, v, n, shift = u[on_ridge], v[on_ridge], n[on_ridge], shift[on_ridge]
+    points = np.column_stack([u + shift * n[:, 0], v + shift * n[:, 1]])
+    return (points, g.shape, n) if with_normals else (points, g.shape)
+
+
+def image_edge_distance(image: np.ndarray, edge_fraction: float = 0.06) -> np.ndarray:
+    """Distance in pixels from each pixel centre to the nearest sub-pixel strong edge point
+    (:func:`image_edge_points`), (H, W) float32, exact (a k-d tree); the image diagonal where there is no edge."""
+    from scipy.spatial import cKDTree
+
+    points, (h, w), normals = image_edge_points(image, edge_fraction, with_normals=True)
+    if len(points) == 0:
+        return np.full((h, w), np.hypot(h, w), dtype=np.float32)
+    # each point stands for a pixel's length of edge: add samples along its tangent, a quarter pixel apart, so the
+    # distance near the edge is to the edge line rather than to a row of points a pixel apart
+    tangent = np.column_stack([-normals[:, 1], normals[:, 0]])
+    points = np.concatenate([points + t * tangent for t in (-0.5, -0.25, 0.0, 0.25, 0.5)])
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    d, _ = cKDTree(points).query(np.column_stack([uu.ravel(), vv.ravel()]), workers=-1)
+    return d.reshape(h, w).astype(np.float32)
 
 
 def _distance_at_scale(distance_px: np.ndarray, scale_px: float) -> np.ndarray:
@@ -358,6 +399,7 @@ def refine_lidar_by_edges(
     edge_offset: float = 0.0,
     max_rotation_deg: float = 3.0,
     max_translation_m: float = 0.2,
+    distances: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Refine ``camera_from_lidar`` by aligning lidar depth edges with image edges (after Levinson and Thrun, RSS
     2013), all frames in one joint objective.
@@ -369,6 +411,8 @@ def refine_lidar_by_edges(
     Gauss-Newton with analytic derivatives of the distance map. The correction is held within
     ``max_rotation_deg`` and ``max_translation_m`` per axis. ``edge_offset`` places the lidar edge points as
     :func:`lidar_depth_edges` does; :func:`profile_edge_offset` estimates it from the frames themselves.
+    ``distances`` are the frames' :func:`image_edge_distance` maps, if already computed (for repeated
+    refinements of the same frames).
 
     A stage's result is kept only if it does not raise the cost on the last stage's map, so that a coarse map
     whose minimum sits off the fine one's cannot pull a good start away.
@@ -384,7 +428,10 @@ def refine_lidar_by_edges(
             "too few lidar depth edges in the scans (need 100 or more) for the targetless refinement"
         )
     t0 = np.asarray(initial_camera_from_lidar, dtype=np.float64)
-    distances = [image_edge_distance(f.image, edge_fraction) for f in frames]
+    if distances is None:
+        distances = [image_edge_distance(f.image, edge_fraction) for f in frames]
+    elif len(distances) != len(frames):
+        raise ValueError(f"{len(distances)} edge-distance maps for {len(frames)} frames")
     objective = _EdgeObjective(frames, edges, distances, t0)
     bounds = np.array([np.radians(max_rotation_deg)] * 3 + [max_translation_m] * 3)
     closeness = [np.exp(-d / 1.5).astype(np.float32) for d in distances]
@@ -424,6 +471,9 @@ def profile_edge_offset(
     ``progress``, if given, is called with each finished candidate's row. Returns (best offset,
     camera_from_lidar refined with it, its info, rows: {offset, cost, correction_rad_m} per candidate)."""
     rows, best = [], None
+    if refine_kw.get("distances") is None:
+        fraction = refine_kw.get("edge_fraction", 0.06)
+        refine_kw["distances"] = [image_edge_distance(f.image, fraction) for f in frames]
     for off in offsets:
         est, info = refine_lidar_by_edges(
             frames, initial_camera_from_lidar, edge_offset=float(off), **refine_kw
