@@ -168,7 +168,8 @@ def test_a_coarse_stage_cannot_pull_the_published_calibration_away(data_dir):
     """Started at KITTI's published extrinsics (the oracle), frame 000000 alone: the 8 px rotation stage's minimum
     sits about 1 degree of roll off (clutter blurred into the coarse map), and before stages had to lower the
     finest map's cost it led the refinement 26 cm away. Now that stage is dropped and the result stays within
-    5 cm and 0.3 degrees (measured 4.1 cm, 0.24 degrees: this frame's own fine optimum)."""
+    5 cm and 0.3 degrees (measured 2.8 cm, 0.17 degrees: this frame's own fine optimum; the first three
+    stages are dropped)."""
     from teleview.calibration.lidar_camera import pose_difference, refine_lidar_by_edges
 
     frames, ref = _kitti_frames(data_dir)
