@@ -8,7 +8,8 @@
 - uncertainty: predicted projection uncertainty of the rig-constrained dolly solve against the spread of 20 noisy
   repeats;
 - lidar: the targetless edge refinement on the two KITTI object frames, jointly, from 8 fixed 5 cm / 1 degree
-  perturbations split equally over the axes and from 6 random-direction ones, and the edge-offset profile;
+  perturbations split equally over the axes and from 6 random-direction ones, the edge-offset profile (and its
+  offset from every equal-axis start), and 8 restarts around the published pose at offsets 0 and the profile's;
 - lidar_synthetic: the same refinement on the synthetic street against exact truth, thin and wide beam.
 
     python benchmarks/bench_calib.py [--data ../shared/data] [--skip-lidar | --lidar-only | --stereo-only]
@@ -222,6 +223,7 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
         pose_difference,
         pose_errors_by_axis,
         refine_lidar_by_edges,
+        refine_lidar_with_restarts,
     )
     from teleview.geometry import as_transform, invert, rotation_from_rvec, transform_points
     from teleview.rig.kitti import kitti_object_rig
@@ -293,7 +295,36 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
 
     start = equal_axis_perturbations(8, seed=7)[0] @ ref
     best, est, _, rows = profile_edge_offset(frames, start)
-    et, er = pose_errors_by_axis(est, ref)
+    profile_t, profile_r = pose_errors_by_axis(est, ref)
+    # the profile's offset from every equal-axis start: one optimum or several?
+    at_best = []
+    for p in equal_axis_perturbations(8, seed=7):
+        e, info = refine_lidar_by_edges(frames, p @ ref, edge_offset=best)
+        et, er = pose_errors_by_axis(e, ref)
+        at_best.append(
+            {
+                "axis_cm": (et * 100).tolist(),
+                "cm": float(np.linalg.norm(et) * 100),
+                "deg": float(np.linalg.norm(er)),
+                "cost": info["cost"],
+            }
+        )
+    restarts = {}
+    for off in (0.0, best):
+        e, info = refine_lidar_with_restarts(frames, ref, restarts=8, edge_offset=off)
+        et, er = pose_errors_by_axis(e, ref)
+        restarts[f"offset {off:g}"] = {
+            "kept_axis_cm": (et * 100).tolist(),
+            "kept_cm": float(np.linalg.norm(et) * 100),
+            "kept_deg": float(np.linalg.norm(er)),
+            "equal_ends": f"{sum(x['equal'] for x in info['ends'])}/{len(info['ends'])}",
+            "spread_cm": (info["spread_translation_m"] * 100).tolist(),
+            "spread_deg": info["spread_rotation_deg"].tolist(),
+            "ends_cm_from_published": [
+                float(np.linalg.norm(pose_errors_by_axis(x["camera_from_lidar"], ref)[0]) * 100)
+                for x in info["ends"]
+            ],
+        }
     single = {}
     for i, name in enumerate(("object/000000", "object/000001")):
         ends = []
@@ -317,11 +348,13 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
         "edge_offset_profile": {
             "start": "equal_axis[0]",
             "best_offset": best,
-            "end_axis_cm": (et * 100).tolist(),
-            "end_cm": float(np.linalg.norm(et) * 100),
-            "end_deg": float(np.linalg.norm(er)),
+            "end_axis_cm": (profile_t * 100).tolist(),
+            "end_cm": float(np.linalg.norm(profile_t) * 100),
+            "end_deg": float(np.linalg.norm(profile_r)),
             "rows": rows,
+            "best_offset_from_equal_axis": at_best,
         },
+        "restarts_from_published": restarts,
     }
 
 

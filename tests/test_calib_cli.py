@@ -167,6 +167,34 @@ def test_calib_lidar_on_a_kitti_frame_writes_what_the_library_refines(data_dir, 
     assert not np.allclose(est, start, atol=1e-4)  # it did move
 
 
+@pytest.mark.data
+def test_calib_lidar_restarts_print_the_spread_and_write_the_kept_end(data_dir, tmp_path):
+    """`--restarts 2` on KITTI frame 000000: a table of the 3 ends and their spread, and the rig it writes holds
+    the kept end of refine_lidar_with_restarts on the same frame (the oracle: the library called directly)."""
+    import cv2
+
+    from teleview.calibration.lidar_camera import EdgeFrame, refine_lidar_with_restarts
+    from teleview.rig.load import load_rig
+
+    out = tmp_path / "rig.toml"
+    res = runner.invoke(app, _kitti_lidar_args(data_dir, "--restarts", "2", "--out", str(out)))
+    assert res.exit_code == 0, res.output
+    assert "ends from each start" in res.output and "of 3 ends as cheap as the kept one" in res.output
+    root = data_dir / "kitti" / "object"
+    rig = load_rig(root / "calib" / "000000.txt")
+    img = cv2.cvtColor(cv2.imread(str(root / "image_2" / "000000.png")), cv2.COLOR_BGR2RGB)
+    pts = np.fromfile(root / "velodyne" / "000000.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+    est, info = refine_lidar_with_restarts(
+        [EdgeFrame(rig.camera("cam2"), img, pts)], rig.camera_from_lidar("cam2", "velodyne"), restarts=2
+    )
+    st = info["spread_translation_m"] * 100
+    assert f"the {sum(e['equal'] for e in info['ends'])} of 3 ends" in res.output
+    assert f"({st[0]:.2f}, {st[1]:.2f}, {st[2]:.2f}) cm" in res.output
+    assert np.allclose(load_rig(out).camera_from_lidar("cam2", "velodyne"), est, atol=1e-9)
+    res = runner.invoke(app, _kitti_lidar_args(data_dir, "--restarts", "-1"))
+    assert res.exit_code != 0 and "--restarts" in res.output
+
+
 def test_calib_lidar_rejects_a_bad_edge_offset(data_dir):
     res = runner.invoke(app, _kitti_lidar_args(data_dir, "--edge-offset", "half"))
     assert res.exit_code == 1

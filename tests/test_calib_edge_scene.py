@@ -16,6 +16,7 @@ from teleview.calibration.lidar_camera import (
     pose_errors_by_axis,
     profile_edge_offset,
     refine_lidar_by_edges,
+    refine_lidar_with_restarts,
     scan_rings,
 )
 
@@ -131,3 +132,27 @@ def test_edge_offset_moves_edge_points_across_the_gap(thin_beam):
     # the moved point's azimuth is one step (0.18 degrees) from the near point's
     daz = np.angle(np.exp(1j * (np.arctan2(far[:, 1], far[:, 0]) - np.arctan2(near[:, 1], near[:, 0]))))
     assert np.allclose(np.abs(daz), STEP_RAD, atol=1e-9)
+
+
+def test_restarts_on_the_street_all_end_in_one_minimum(thin_beam):
+    """Four scenes pin the extrinsics down: from the start and 4 restarts 5 cm / 1 degree around it every end lies
+    within 1.2 cm and 0.1 degree of the simulator's truth (the oracle), the ends spread less than 0.3 cm and
+    0.03 degree on every axis (measured 0.05 cm, 0.004 degree; on the two KITTI frames 1.35 cm, see
+    test_calib_lidar), and the kept end is the cheapest, each end exactly what a refinement from its start gives."""
+    start = equal_axis_perturbations(1, seed=7)[0] @ KITTI_LIKE_CAMERA_FROM_LIDAR
+    distances = [image_edge_distance(f.image) for f in thin_beam]
+    seen = []
+    est, info = refine_lidar_with_restarts(
+        thin_beam, start, restarts=4, edge_offset=0.5, distances=distances, progress=seen.append
+    )
+    assert len(info["ends"]) == len(seen) == 5 and all(e["equal"] for e in info["ends"])
+    for e in info["ends"]:
+        et, er = pose_errors_by_axis(e["camera_from_lidar"], KITTI_LIKE_CAMERA_FROM_LIDAR)
+        assert np.linalg.norm(et) < 0.012 and np.linalg.norm(er) < 0.1
+    assert np.all(info["spread_translation_m"] < 0.003) and np.all(info["spread_rotation_deg"] < 0.03)
+    assert info["cost"] == min(e["cost"] for e in info["ends"])
+    restart = equal_axis_perturbations(4, seed=7)[2] @ start
+    direct, _ = refine_lidar_by_edges(thin_beam, restart, edge_offset=0.5, distances=distances)
+    assert np.allclose(info["ends"][3]["camera_from_lidar"], direct, atol=1e-12)
+    with pytest.raises(ValueError, match="restarts must be 0 or more"):
+        refine_lidar_with_restarts(thin_beam, start, restarts=-1)

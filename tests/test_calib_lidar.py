@@ -151,6 +151,37 @@ def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
         assert info["final_score"] > info["start_score"]
 
 
+@pytest.mark.data
+def test_restarts_expose_the_two_kitti_optima(data_dir):
+    """From KITTI's published extrinsics (the oracle) and 8 restarts 5 cm / 1 degree around it, the ends fall into
+    the two optima of the lateral/yaw valley (calib.json lidar.equal_axis: lateral -0.7 to -0.9 cm and -1.9 to
+    -2.0 cm): their lateral spread is over 0.8 cm (measured 1.35 cm) and their yaw spread over 0.04 degree
+    (0.074), while every end stays within 2.6 cm and 0.3 degree of the published pose. Both optima count as
+    equally cheap. The kept end is the cheapest; each end is what a refinement from its own start gives."""
+    from teleview.calibration.lidar_camera import (
+        equal_axis_perturbations,
+        image_edge_distance,
+        pose_errors_by_axis,
+        refine_lidar_by_edges,
+        refine_lidar_with_restarts,
+    )
+
+    frames, ref = _kitti_frames(data_dir)
+    distances = [image_edge_distance(f.image) for f in frames]
+    est, info = refine_lidar_with_restarts(frames, ref, restarts=8, distances=distances)
+    assert all(e["equal"] for e in info["ends"])  # both optima cost the same within 0.1 % (measured 0.007 %)
+    assert info["spread_translation_m"][0] > 0.008
+    assert info["spread_rotation_deg"][1] > 0.04
+    for e in info["ends"]:
+        et, er = pose_errors_by_axis(e["camera_from_lidar"], ref)
+        assert np.linalg.norm(et) < 0.026 and np.linalg.norm(er) < 0.3
+    assert info["cost"] == min(e["cost"] for e in info["ends"])
+    for k in (0, 5):
+        s = ref if k == 0 else equal_axis_perturbations(8, seed=7)[k - 1] @ ref
+        direct, _ = refine_lidar_by_edges(frames, s, distances=distances)
+        assert np.allclose(info["ends"][k]["camera_from_lidar"], direct, atol=1e-12)
+
+
 def test_refinement_rejects_no_frames_and_edgeless_scans():
     from teleview.calibration.lidar_camera import EdgeFrame, refine_lidar_by_edges
     from teleview.geometry import CameraModel

@@ -34,6 +34,7 @@ __all__ = [
     "edge_alignment_score",
     "refine_lidar_by_edges",
     "profile_edge_offset",
+    "refine_lidar_with_restarts",
     "pose_difference",
     "pose_errors_by_axis",
     "equal_axis_perturbations",
@@ -491,6 +492,69 @@ def profile_edge_offset(
     if best is None:
         raise ValueError("profile_edge_offset needs at least one candidate offset")
     return best[0]["offset"], best[1], best[2], rows
+
+
+def refine_lidar_with_restarts(
+    frames: list[EdgeFrame],
+    initial_camera_from_lidar: np.ndarray,
+    restarts: int = 8,
+    translation_m: float = 0.05,
+    rotation_deg: float = 1.0,
+    seed: int = 7,
+    equal_cost_fraction: float = 1e-3,
+    progress=None,
+    **refine_kw,
+) -> tuple[np.ndarray, dict]:
+    """The targetless refinement with its repeatability on these frames: refine from the start and from
+    ``restarts`` starts perturbed by ``translation_m`` and ``rotation_deg`` (:func:`equal_axis_perturbations`),
+    and keep the end with the lowest final cost.
+
+    Ends whose cost is within ``equal_cost_fraction`` of the kept one's explain the frames equally well; their
+    spread is what the frames pin down. Where the cost has several nearly equal minima (two along the
+    lateral/yaw valley on the two KITTI frames, 1.1 cm apart and 0.007 % in cost), a correction smaller than
+    that spread is no evidence of drift. Costlier ends are starts that fell into a wrong minimum (on one KITTI
+    frame, 0.2 % and more above the kept cost, 10-30 cm away). ``progress``, if given, is called with each
+    finished (camera_from_lidar, info).
+
+    Returns (camera_from_lidar of the kept end, its info from :func:`refine_lidar_by_edges` plus ``ends``: per
+    start {camera_from_lidar, cost, equal (bool), translation_m (3,) and rotation_deg (3,) from the kept end per
+    axis, as :func:`pose_errors_by_axis` gives them}, and ``spread_translation_m`` / ``spread_rotation_deg``:
+    each axis's range (max - min) over the equally cheap ends)."""
+    if restarts < 0:
+        raise ValueError(f"restarts must be 0 or more, got {restarts}")
+    if refine_kw.get("distances") is None:
+        fraction = refine_kw.get("edge_fraction", 0.06)
+        refine_kw["distances"] = [image_edge_distance(f.image, fraction) for f in frames]
+    t0 = np.asarray(initial_camera_from_lidar, dtype=np.float64)
+    starts = [t0] + [p @ t0 for p in equal_axis_perturbations(restarts, seed, translation_m, rotation_deg)]
+    runs = []
+    for start in starts:
+        runs.append(refine_lidar_by_edges(frames, start, **refine_kw))
+        if progress is not None:
+            progress(runs[-1])
+    est, info = min(runs, key=lambda r: r[1]["cost"])
+    ends = []
+    for e, i in runs:
+        dt, dr = pose_errors_by_axis(e, est)
+        equal = bool(i["cost"] <= info["cost"] + equal_cost_fraction * abs(info["cost"]))
+        ends.append(
+            {
+                "camera_from_lidar": e,
+                "cost": i["cost"],
+                "equal": equal,
+                "translation_m": dt,
+                "rotation_deg": dr,
+            }
+        )
+    dts = np.array([e["translation_m"] for e in ends if e["equal"]])
+    drs = np.array([e["rotation_deg"] for e in ends if e["equal"]])
+    info = {
+        **info,
+        "ends": ends,
+        "spread_translation_m": dts.max(axis=0) - dts.min(axis=0),
+        "spread_rotation_deg": drs.max(axis=0) - drs.min(axis=0),
+    }
+    return est, info
 
 
 def pose_errors_by_axis(estimate: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

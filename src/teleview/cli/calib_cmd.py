@@ -302,6 +302,44 @@ def targetless(
     typer.echo(f"wrote {out}")
 
 
+def _refine_with_restarts(frames, start, offset: float, restarts: int):
+    """refine_lidar_with_restarts with a progress bar, then a table of the ends and their spread."""
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+    from teleview.calibration.lidar_camera import refine_lidar_with_restarts
+
+    with Progress(transient=True) as bar:
+        task = bar.add_task("refining from each start", total=restarts + 1)
+        est, info = refine_lidar_with_restarts(
+            frames, start, restarts, edge_offset=offset, progress=lambda _run: bar.advance(task)
+        )
+    table = Table(
+        title="ends from each start, per axis from the kept end (camera frame: x right, y down, z forward)"
+    )
+    for col in ("start", "cost", "", "x cm", "y cm", "z cm", "rx deg", "ry deg", "rz deg"):
+        table.add_column(col, justify="right")
+    for k, e in enumerate(info["ends"]):
+        mark = " *" if e["camera_from_lidar"] is est else ""
+        table.add_row(
+            ("rig" if k == 0 else str(k)) + mark,
+            f"{e['cost']:.1f}",
+            "equal" if e["equal"] else "costlier",
+            *(f"{v * 100:+.2f}" for v in e["translation_m"]),
+            *(f"{v:+.3f}" for v in e["rotation_deg"]),
+        )
+    Console().print(table)
+    st, sr = info["spread_translation_m"] * 100, info["spread_rotation_deg"]
+    equal = sum(e["equal"] for e in info["ends"])
+    typer.echo(
+        f"spread over the {equal} of {restarts + 1} ends as cheap as the kept one (within 0.1 %): "
+        f"({st[0]:.2f}, {st[1]:.2f}, {st[2]:.2f}) cm, ({sr[0]:.3f}, {sr[1]:.3f}, {sr[2]:.3f}) deg; a correction "
+        "within it is no evidence of drift. Costlier ends fell into wrong minima."
+    )
+    return est, info
+
+
 @calib_app.command("lidar")
 def lidar(
     rig_path: Path = typer.Argument(
@@ -321,11 +359,20 @@ def lidar(
         "the gap: 0 = the near point (Levinson and Thrun), 0.5 = halfway (right for a thin beam), 0.5 - b/step "
         "for a beam of half-width b; or 'profile' to estimate it with the extrinsics (11 refinements).",
     ),
+    restarts: int = typer.Option(
+        0,
+        "--restarts",
+        min=0,
+        help="Also refine from N starts 5 cm / 1 deg around the rig's pose and keep the lowest-cost end; prints "
+        "each end and the spread of those as cheap as the kept one, the method's repeatability on these frames "
+        "(a smaller correction is no evidence of drift).",
+    ),
 ) -> None:
     """Targetless check/refinement of camera_from_lidar: align lidar depth edges with image edges.
 
     Prints the edge-alignment score before and after and the correction; with --edge-offset profile, the
-    alignment cost of each candidate offset (the lowest is used)."""
+    alignment cost of each candidate offset (the lowest is used); with --restarts N, each end's cost and its
+    offset from the kept end, and the spread over the ends."""
     import dataclasses
 
     import cv2
@@ -392,6 +439,10 @@ def lidar(
                     f"{np.degrees(np.linalg.norm(c[:3])):.3f}",
                 )
             Console().print(table)
+            if restarts:
+                est, info = _refine_with_restarts(frames, start, offset, restarts)
+        elif restarts:
+            est, info = _refine_with_restarts(frames, start, offset, restarts)
         else:
             est, info = refine_lidar_by_edges(frames, start, edge_offset=offset)
     except ValueError as exc:
