@@ -214,6 +214,18 @@ def bench_dolly(runs: int) -> dict:
     return out
 
 
+def _end_error(estimate: np.ndarray, reference: np.ndarray) -> dict:
+    """A refinement's end against the reference: per-axis cm, |t| in cm, |r| in degrees."""
+    from teleview.calibration.lidar_camera import pose_errors_by_axis
+
+    et, er = pose_errors_by_axis(estimate, reference)
+    return {
+        "axis_cm": (et * 100).tolist(),
+        "cm": float(np.linalg.norm(et) * 100),
+        "deg": float(np.linalg.norm(er)),
+    }
+
+
 def bench_lidar(data_dir: Path, trials: int) -> dict:
     import cv2
 
@@ -300,15 +312,7 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
     at_best = []
     for p in equal_axis_perturbations(8, seed=7):
         e, info = refine_lidar_by_edges(frames, p @ ref, edge_offset=best)
-        et, er = pose_errors_by_axis(e, ref)
-        at_best.append(
-            {
-                "axis_cm": (et * 100).tolist(),
-                "cm": float(np.linalg.norm(et) * 100),
-                "deg": float(np.linalg.norm(er)),
-                "cost": info["cost"],
-            }
-        )
+        at_best.append({**_end_error(e, ref), "cost": info["cost"]})
     restarts = {}
     for off in (0.0, best):
         e, info = refine_lidar_with_restarts(frames, ref, restarts=8, edge_offset=off)
@@ -330,14 +334,7 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
         ends = []
         for p in [np.eye(4), *equal_axis_perturbations(8, seed=7)]:
             e, _ = refine_lidar_by_edges(frames[i : i + 1], p @ ref)
-            et, er = pose_errors_by_axis(e, ref)
-            ends.append(
-                {
-                    "axis_cm": (et * 100).tolist(),
-                    "cm": float(np.linalg.norm(et) * 100),
-                    "deg": float(np.linalg.norm(er)),
-                }
-            )
+            ends.append(_end_error(e, ref))
         single[name] = {"from_published": ends[0], "from_equal_axis": ends[1:]}
     return {
         "frames": ["object/000000", "object/000001"],
@@ -380,14 +377,7 @@ def bench_edge_scene() -> dict:
             ends = []
             for p in equal_axis_perturbations(4, seed=7):
                 est, _ = refine_lidar_by_edges(frames, p @ truth, edge_offset=off)
-                et, er = pose_errors_by_axis(est, truth)
-                ends.append(
-                    {
-                        "axis_cm": (et * 100).tolist(),
-                        "cm": float(np.linalg.norm(et) * 100),
-                        "deg": float(np.linalg.norm(er)),
-                    }
-                )
+                ends.append(_end_error(est, truth))
             cases[label] = {
                 "offset": off,
                 "max_cm": max(e["cm"] for e in ends),
