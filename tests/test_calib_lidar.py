@@ -242,3 +242,21 @@ def test_image_edge_points_find_a_blurred_step_to_a_tenth_of_a_pixel(angle_deg):
     dist = image_edge_distance(img)
     v, u = np.mgrid[10:54, 20:60]
     assert np.allclose(dist[v, u], np.abs(u * np.cos(a) + v * np.sin(a) - c), atol=0.15)
+
+
+def test_image_edge_points_on_an_image_with_more_edge_pixels_than_remap_takes():
+    """1000 x 2400 px of vertical stripes 8 px wide, their edges at u = 8 j + 3.3 (the oracle, area-sampled on a
+    4x grid and blurred): about 300,000 Canny pixels, more than the 32767 rows cv2.remap accepts (this used to
+    raise). Every refined point lies within 0.15 px of its stripe edge."""
+    from teleview.calibration.lidar_camera import image_edge_points
+
+    k, h, w = 4, 1000, 2400
+    u = (np.arange(w * k) + 0.5) / k - 0.5
+    row = np.where(np.floor((u - 3.3) / 8) % 2 == 0, 60.0, 190.0)
+    img = cv2.resize(np.tile(row, (8, 1)), (w, 8), interpolation=cv2.INTER_AREA)
+    img = np.clip(cv2.GaussianBlur(np.tile(img[:1], (h, 1)), (0, 0), 0.8), 0, 255).astype(np.uint8)
+    pts, _ = image_edge_points(img, edge_fraction=0.3)
+    inner = (pts[:, 1] > 4) & (pts[:, 1] < h - 5) & (pts[:, 0] > 8) & (pts[:, 0] < w - 9)
+    assert inner.sum() > 32767
+    off = (pts[inner, 0] - 3.3 + 4) % 8 - 4  # to the nearest edge u = 8 j + 3.3
+    assert np.max(np.abs(off)) < 0.15, np.max(np.abs(off))

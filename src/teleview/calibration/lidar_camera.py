@@ -258,9 +258,8 @@ def image_edge_points(image: np.ndarray, edge_fraction: float = 0.06, with_norma
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
 
     def along(sign):
-        uu = (u + sign * n[:, 0]).astype(np.float32).reshape(-1, 1)
-        vv = (v + sign * n[:, 1]).astype(np.float32).reshape(-1, 1)
-        return cv2.remap(mag, uu, vv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+        # bilinear in numpy: cv2.remap refuses maps of 32767 or more rows, and large images have more edge pixels
+        return _bilinear(mag, np.column_stack([u + sign * n[:, 0], v + sign * n[:, 1]]))
 
     before, here, after = along(-1.0), mag[v, u], along(1.0)
     curvature = before - 2.0 * here + after
