@@ -86,7 +86,7 @@ def test_thin_beam_edges_are_unbiased_halfway_across_the_gap(thin_beam):
     """With a thin beam the true edge lies anywhere between the near ray and the far one: halfway across (offset
     0.5) the refinement lands within 1.2 cm and 0.1 degree of the truth from 5 cm / 1 degree starts, while the near
     points themselves (offset 0) narrow every silhouette by half a step and pull the lidar forward by over 1.5 cm
-    (measured, calib.json lidar_synthetic: 0.59 cm against z -2.2 cm)."""
+    (measured, calib.json lidar_synthetic: 0.57 cm against z -2.2 cm)."""
     half = _ends(thin_beam, 0.5)
     assert np.all(np.linalg.norm(half[:, :3], axis=1) < 1.2)
     assert np.all(np.linalg.norm(half[:, 3:], axis=1) < 0.1)
@@ -98,7 +98,7 @@ def test_thin_beam_edges_are_unbiased_halfway_across_the_gap(thin_beam):
 def test_wide_beam_edges_are_unbiased_at_the_near_point(wide_beam):
     """A beam half a step wide widens each near silhouette by half a step, which cancels the half step the near
     point sits inside it: offset 0.5 - b / step = 0.02, and the near points land within 1 cm and 0.1 degree
-    (measured 0.40 cm); the thin-beam offset 0.5 now pushes the lidar back by over 1.5 cm (measured z +2.7 cm)."""
+    (measured 0.38 cm); the thin-beam offset 0.5 now pushes the lidar back by over 1.5 cm (measured z +2.7 cm)."""
     near = _ends(wide_beam, 0.0)
     assert np.all(np.linalg.norm(near[:, :3], axis=1) < 1.0)
     assert np.all(np.linalg.norm(near[:, 3:], axis=1) < 0.1)
@@ -137,7 +137,7 @@ def test_edge_offset_moves_edge_points_across_the_gap(thin_beam):
 def test_restarts_on_the_street_all_end_in_one_minimum(thin_beam):
     """Four scenes pin the extrinsics down: from the start and 4 restarts 5 cm / 1 degree around it every end lies
     within 1.2 cm and 0.1 degree of the simulator's truth (the oracle), the ends spread less than 0.3 cm and
-    0.03 degree on every axis (measured 0.05 cm, 0.004 degree; on the two KITTI frames 1.35 cm, see
+    0.03 degree on every axis (measured 0.05 cm, 0.004 degree; on the two KITTI frames 1.29 cm, see
     test_calib_lidar), and the kept end is the cheapest, each end exactly what a refinement from its start gives."""
     start = equal_axis_perturbations(1, seed=7)[0] @ KITTI_LIKE_CAMERA_FROM_LIDAR
     distances = [image_edge_distance(f.image) for f in thin_beam]

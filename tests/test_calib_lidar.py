@@ -121,9 +121,9 @@ def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
     extrinsics (the oracle), the joint two-frame refinement comes back closer than the perturbation on every
     translation and rotation axis, within 0.3 degrees (the issue's bound) and 2.6 cm, the vertical within 1 cm.
 
-    Measured (benchmarks/results/calib.json, lidar.equal_axis): 1.84-2.45 cm, 0.08-0.14 degrees; under the issue's
-    2 cm from 5 of the 8 starts. The ends fall in two optima along the lateral/yaw valley whose costs differ by
-    0.01 %: lateral -0.7 to -0.9 cm from five starts, -1.9 to -2.0 cm from three; forward 1.1-1.6 cm. Before
+    Measured (benchmarks/results/calib.json, lidar.equal_axis): 1.82-2.44 cm, 0.08-0.14 degrees; under the issue's
+    2 cm from 6 of the 8 starts. The ends fall in two optima along the lateral/yaw valley whose costs differ by
+    0.01 %: lateral -0.7 to -0.9 cm from six starts, -1.8 to -2.0 cm from two; forward 1.1-1.6 cm. Before
     sub-pixel image edges: 2.45-3.37 cm, closer on every axis from 7 of 8; before the ring split was mended,
     2.44 cm from every start."""
     from teleview.calibration.lidar_camera import (
@@ -154,9 +154,9 @@ def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
 @pytest.mark.data
 def test_restarts_expose_the_two_kitti_optima(data_dir):
     """From KITTI's published extrinsics (the oracle) and 8 restarts 5 cm / 1 degree around it, the ends fall into
-    the two optima of the lateral/yaw valley (calib.json lidar.equal_axis: lateral -0.7 to -0.9 cm and -1.9 to
-    -2.0 cm): their lateral spread is over 0.8 cm (measured 1.35 cm) and their yaw spread over 0.04 degree
-    (0.074), while every end stays within 2.6 cm and 0.3 degree of the published pose. Both optima count as
+    the two optima of the lateral/yaw valley (calib.json lidar.equal_axis: lateral -0.7 to -0.9 cm and -1.8 to
+    -2.0 cm): their lateral spread is over 0.8 cm (measured 1.29 cm) and their yaw spread over 0.04 degree
+    (0.067), while every end stays within 2.6 cm and 0.3 degree of the published pose. Both optima count as
     equally cheap. The kept end is the cheapest; each end is what a refinement from its own start gives."""
     from teleview.calibration.lidar_camera import (
         equal_axis_perturbations,
