@@ -307,7 +307,7 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
 
     start = equal_axis_perturbations(8, seed=7)[0] @ ref
     best, est, _, rows = profile_edge_offset(frames, start)
-    profile_t, profile_r = pose_errors_by_axis(est, ref)
+    profile_end = _end_error(est, ref)
     # the profile's offset from every equal-axis start: one optimum or several?
     at_best = []
     for p in equal_axis_perturbations(8, seed=7):
@@ -316,18 +316,12 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
     restarts = {}
     for off in (0.0, best):
         e, info = refine_lidar_with_restarts(frames, ref, restarts=8, edge_offset=off)
-        et, er = pose_errors_by_axis(e, ref)
         restarts[f"offset {off:g}"] = {
-            "kept_axis_cm": (et * 100).tolist(),
-            "kept_cm": float(np.linalg.norm(et) * 100),
-            "kept_deg": float(np.linalg.norm(er)),
+            **{f"kept_{k}": v for k, v in _end_error(e, ref).items()},
             "equal_ends": f"{sum(x['equal'] for x in info['ends'])}/{len(info['ends'])}",
             "spread_cm": (info["spread_translation_m"] * 100).tolist(),
             "spread_deg": info["spread_rotation_deg"].tolist(),
-            "ends_cm_from_published": [
-                float(np.linalg.norm(pose_errors_by_axis(x["camera_from_lidar"], ref)[0]) * 100)
-                for x in info["ends"]
-            ],
+            "ends_cm_from_published": [_end_error(x["camera_from_lidar"], ref)["cm"] for x in info["ends"]],
         }
     single = {}
     for i, name in enumerate(("object/000000", "object/000001")):
@@ -345,9 +339,7 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
         "edge_offset_profile": {
             "start": "equal_axis[0]",
             "best_offset": best,
-            "end_axis_cm": (profile_t * 100).tolist(),
-            "end_cm": float(np.linalg.norm(profile_t) * 100),
-            "end_deg": float(np.linalg.norm(profile_r)),
+            **{f"end_{k}": v for k, v in profile_end.items()},
             "rows": rows,
             "best_offset_from_equal_axis": at_best,
         },

@@ -457,6 +457,13 @@ def refine_lidar_by_edges(
     return est, info
 
 
+def _share_distances(frames, refine_kw: dict) -> None:
+    """Compute the frames' edge-distance maps once into ``refine_kw`` for repeated refinements of them."""
+    if refine_kw.get("distances") is None:
+        fraction = refine_kw.get("edge_fraction", 0.06)
+        refine_kw["distances"] = [image_edge_distance(f.image, fraction) for f in frames]
+
+
 def profile_edge_offset(
     frames: list[EdgeFrame],
     initial_camera_from_lidar: np.ndarray,
@@ -471,9 +478,7 @@ def profile_edge_offset(
     ``progress``, if given, is called with each finished candidate's row. Returns (best offset,
     camera_from_lidar refined with it, its info, rows: {offset, cost, correction_rad_m} per candidate)."""
     rows, best = [], None
-    if refine_kw.get("distances") is None:
-        fraction = refine_kw.get("edge_fraction", 0.06)
-        refine_kw["distances"] = [image_edge_distance(f.image, fraction) for f in frames]
+    _share_distances(frames, refine_kw)
     for off in offsets:
         est, info = refine_lidar_by_edges(
             frames, initial_camera_from_lidar, edge_offset=float(off), **refine_kw
@@ -521,9 +526,7 @@ def refine_lidar_with_restarts(
     each axis's range (max - min) over the equally cheap ends)."""
     if restarts < 0:
         raise ValueError(f"restarts must be 0 or more, got {restarts}")
-    if refine_kw.get("distances") is None:
-        fraction = refine_kw.get("edge_fraction", 0.06)
-        refine_kw["distances"] = [image_edge_distance(f.image, fraction) for f in frames]
+    _share_distances(frames, refine_kw)
     t0 = np.asarray(initial_camera_from_lidar, dtype=np.float64)
     starts = [t0] + [p @ t0 for p in equal_axis_perturbations(restarts, seed, translation_m, rotation_deg)]
     runs = []

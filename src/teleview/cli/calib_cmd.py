@@ -415,8 +415,9 @@ def lidar(
             EdgeFrame(cam, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), raw.reshape(-1, 4)[:, :3].astype(np.float64))
         )
     start = rig.camera_from_lidar(camera, lidar_name)
+    profiled = offset is None
     try:
-        if offset is None:
+        if profiled:
             from rich.console import Console
             from rich.progress import Progress
             from rich.table import Table
@@ -439,11 +440,9 @@ def lidar(
                     f"{np.degrees(np.linalg.norm(c[:3])):.3f}",
                 )
             Console().print(table)
-            if restarts:
-                est, info = _refine_with_restarts(frames, start, offset, restarts)
-        elif restarts:
+        if restarts:
             est, info = _refine_with_restarts(frames, start, offset, restarts)
-        else:
+        elif not profiled:
             est, info = refine_lidar_by_edges(frames, start, edge_offset=offset)
     except ValueError as exc:
         _fail(str(exc))
