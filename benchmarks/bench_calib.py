@@ -8,9 +8,12 @@
 - uncertainty: predicted projection uncertainty of the rig-constrained dolly solve against the spread of 20 noisy
   repeats;
 - lidar: the targetless edge refinement on the two KITTI object frames, jointly, from 8 fixed 5 cm / 1 degree
-  perturbations split equally over the axes and from 6 random-direction ones, the edge-offset profile (and its
-  offset from every equal-axis start), and 8 restarts around the published pose at offsets 0 and the profile's;
-- lidar_synthetic: the same refinement on the synthetic street against exact truth, thin and wide beam.
+  perturbations split equally over the axes and from 6 random-direction ones, beside the baseline (the cost on
+  the single 6 % strong-edge threshold, the default before); the edge-offset profile (and its offset from every
+  equal-axis start); 8 restarts around the published pose at offsets 0 and the profile's; and how the result
+  moves with the range of thresholds averaged over (every range tried, not just the default);
+- lidar_synthetic: the same refinement on the synthetic street against exact truth, thin and wide beam, beside
+  the single-threshold baseline.
 
     python benchmarks/bench_calib.py [--data ../shared/data] [--skip-lidar | --lidar-only | --stereo-only]
         -> results/calib.json
@@ -252,12 +255,12 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
         # consistent with frame 0's extrinsics, so one camera_from_lidar holds for both
         frames.append(EdgeFrame(rig.camera("cam2"), img, transform_points(invert(ref) @ t, pts)))
 
-    def run(perturbations):
+    def run(perturbations, **refine_kw):
         rows = []
         for p in perturbations:
             pert = p @ ref
             t0 = time.perf_counter()
-            est, info = refine_lidar_by_edges(frames, pert)
+            est, info = refine_lidar_by_edges(frames, pert, **refine_kw)
             el = time.perf_counter() - t0
             dt, dr = pose_difference(est, ref)
             dt0, dr0 = pose_difference(pert, ref)
@@ -316,13 +319,7 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
     restarts = {}
     for off in (0.0, best):
         e, info = refine_lidar_with_restarts(frames, ref, restarts=8, edge_offset=off)
-        restarts[f"offset {off:g}"] = {
-            **{f"kept_{k}": v for k, v in _end_error(e, ref).items()},
-            "equal_ends": f"{sum(x['equal'] for x in info['ends'])}/{len(info['ends'])}",
-            "spread_cm": (info["spread_translation_m"] * 100).tolist(),
-            "spread_deg": info["spread_rotation_deg"].tolist(),
-            "ends_cm_from_published": [_end_error(x["camera_from_lidar"], ref)["cm"] for x in info["ends"]],
-        }
+        restarts[f"offset {off:g}"] = _restart_summary(e, info, ref)
     single = {}
     for i, name in enumerate(("object/000000", "object/000001")):
         ends = []
@@ -330,11 +327,21 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
             e, _ = refine_lidar_by_edges(frames[i : i + 1], p @ ref)
             ends.append(_end_error(e, ref))
         single[name] = {"from_published": ends[0], "from_equal_axis": ends[1:]}
+    # the baseline: the cost on one strong-edge threshold, 6 % (the default before the thresholds were averaged)
+    baseline = {
+        "edge_fraction": 0.06,
+        "equal_axis": run(equal_axis_perturbations(8, seed=7), edge_fraction=0.06),
+        "random_direction": run(random_direction, edge_fraction=0.06),
+    }
+    e, info = refine_lidar_with_restarts(frames, ref, restarts=8, edge_fraction=0.06)
+    baseline["restarts_from_published"] = _restart_summary(e, info, ref)
     return {
         "frames": ["object/000000", "object/000001"],
         "single_frame": single,
         "equal_axis": run(equal_axis_perturbations(8, seed=7)),
         "random_direction": run(random_direction),
+        "baseline_single_threshold": baseline,
+        "threshold_ranges": _threshold_ranges(frames, ref),
         "truth_score": refine_truth_score(frames, ref),
         "edge_offset_profile": {
             "start": "equal_axis[0]",
@@ -345,6 +352,94 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
         },
         "restarts_from_published": restarts,
     }
+
+
+def _restart_summary(kept: np.ndarray, info: dict, ref: np.ndarray) -> dict:
+    """refine_lidar_with_restarts' outcome against the reference: the kept end, how many ends were as cheap, their
+    spread, and every end's distance from the reference."""
+    return {
+        **{f"kept_{k}": v for k, v in _end_error(kept, ref).items()},
+        "equal_ends": f"{sum(x['equal'] for x in info['ends'])}/{len(info['ends'])}",
+        "spread_cm": (info["spread_translation_m"] * 100).tolist(),
+        "spread_deg": info["spread_rotation_deg"].tolist(),
+        "ends_cm_from_published": [_end_error(x["camera_from_lidar"], ref)["cm"] for x in info["ends"]],
+    }
+
+
+# every range of strong-edge thresholds tried when the averaging was introduced, in the order tried (the default,
+# 5-10 % by 1, came first); the figures for all of them are kept, so that the default's margin can be judged
+THRESHOLD_RANGES = (
+    (0.05, 0.10, 0.01),
+    (0.06, 0.12, 0.02),
+    (0.04, 0.12, 0.01),
+    (0.05, 0.09, 0.01),
+    (0.05, 0.10, 0.005),
+    (0.04, 0.10, 0.01),
+    (0.05, 0.11, 0.01),
+    (0.06, 0.10, 0.01),
+    (0.04, 0.08, 0.01),
+    (0.03, 0.10, 0.01),
+    (0.05, 0.10, 0.025),
+)
+
+
+def _threshold_ranges(frames, ref) -> list[dict]:
+    """Per range of averaged thresholds: the ends from the 8 equal-axis starts, and the cheapest of 9 ends around
+    the published pose (restarts seeded apart from the test starts), i.e. where the cost's minimum lies."""
+    from teleview.calibration.lidar_camera import (
+        equal_axis_perturbations,
+        image_edge_distances,
+        pose_errors_by_axis,
+        refine_lidar_by_edges,
+        refine_lidar_with_restarts,
+    )
+
+    maps = {}
+
+    def stack(fractions):
+        for f in fractions:
+            if f not in maps:
+                maps[f] = [image_edge_distances(fr.image, f, 24.0)[0] for fr in frames]
+        return [np.stack([maps[f][i] for f in fractions]) for i in range(len(frames))]
+
+    out = []
+    for lo, hi, step in THRESHOLD_RANGES:
+        fractions = tuple(float(f) for f in np.round(np.arange(lo, hi + 1e-9, step), 4))
+        kw = {"edge_fraction": fractions, "distances": stack(fractions)}
+        ends = []
+        for p in equal_axis_perturbations(8, seed=7):
+            e, _ = refine_lidar_by_edges(frames, p @ ref, **kw)
+            et, er = pose_errors_by_axis(e, ref)
+            st, sr = pose_errors_by_axis(p @ ref, ref)
+            ends.append(
+                {
+                    **_end_error(e, ref),
+                    "closer_on_every_axis": bool(
+                        np.all(np.abs(et) < np.abs(st)) and np.all(np.abs(er) < np.abs(sr))
+                    ),
+                }
+            )
+        kept, info = refine_lidar_with_restarts(frames, ref, restarts=8, seed=11, **kw)
+        row = {
+            "fractions": fractions,
+            "within_2_cm_0_3_deg": f"{sum(x['cm'] < 2 and x['deg'] < 0.3 for x in ends)}/{len(ends)}",
+            "closer_on_every_axis": f"{sum(x['closer_on_every_axis'] for x in ends)}/{len(ends)}",
+            "end_cm_min": min(x["cm"] for x in ends),
+            "end_cm_max": max(x["cm"] for x in ends),
+            "end_cm_median": float(np.median([x["cm"] for x in ends])),
+            "cheapest_around_published": _restart_summary(kept, info, ref),
+        }
+        out.append(row)
+        print(
+            "thresholds",
+            lo,
+            hi,
+            step,
+            row["within_2_cm_0_3_deg"],
+            round(row["end_cm_min"], 2),
+            round(row["end_cm_max"], 2),
+        )
+    return out
 
 
 def bench_edge_scene() -> dict:
@@ -376,6 +471,20 @@ def bench_edge_scene() -> dict:
                 "max_deg": max(e["deg"] for e in ends),
                 "ends": ends,
             }
+        # the baseline: one strong-edge threshold, 6 %
+        cases["baseline_single_threshold"] = {}
+        for label, off in (("0", 0.0), ("0.5", 0.5)):
+            ends = [
+                _end_error(
+                    refine_lidar_by_edges(frames, p @ truth, edge_offset=off, edge_fraction=0.06)[0], truth
+                )
+                for p in equal_axis_perturbations(4, seed=7)
+            ]
+            cases["baseline_single_threshold"][label] = {
+                "offset": off,
+                "max_cm": max(e["cm"] for e in ends),
+                "ends": ends,
+            }
         best, est, _, rows = profile_edge_offset(frames, equal_axis_perturbations(1, seed=7)[0] @ truth)
         et, _ = pose_errors_by_axis(est, truth)
         cases["profile"] = {
@@ -404,16 +513,23 @@ def bench_edge_scene() -> dict:
             }
         out[name] = cases
         print(
-            name, {k: round(v.get("max_cm", v.get("end_cm")), 2) for k, v in cases.items()}, "profile", best
+            name,
+            {k: round(v.get("max_cm", v.get("end_cm", 0.0)), 2) for k, v in cases.items()},
+            "profile",
+            best,
         )
     return out
 
 
 def refine_truth_score(frames, ref) -> float:
     """Edge-alignment score (1.5 px closeness map) at the published extrinsics, for comparison with the ends."""
-    from teleview.calibration.lidar_camera import edge_alignment_score, image_edge_distance, lidar_depth_edges
+    from teleview.calibration.lidar_camera import (
+        edge_alignment_score,
+        image_edge_distances,
+        lidar_depth_edges,
+    )
 
-    fields = [np.exp(-image_edge_distance(f.image) / 1.5).astype(np.float32) for f in frames]
+    fields = [np.exp(-image_edge_distances(f.image) / 1.5).mean(0).astype(np.float32) for f in frames]
     return edge_alignment_score(ref, frames, fields, [lidar_depth_edges(f.points_in_lidar) for f in frames])
 
 

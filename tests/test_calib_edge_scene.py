@@ -11,7 +11,7 @@ import pytest
 from teleview.calibration.edge_scene import KITTI_LIKE_CAMERA_FROM_LIDAR, edge_scene, render_edge_frame
 from teleview.calibration.lidar_camera import (
     equal_axis_perturbations,
-    image_edge_distance,
+    image_edge_distances,
     lidar_depth_edges,
     pose_errors_by_axis,
     profile_edge_offset,
@@ -71,7 +71,7 @@ def test_scan_rings_on_real_kitti_scans(data_dir):
 
 def _ends(frames, offset):
     out = []
-    distances = [image_edge_distance(f.image) for f in frames]
+    distances = [image_edge_distances(f.image) for f in frames]
     for p in equal_axis_perturbations(4, seed=7):
         est, _ = refine_lidar_by_edges(
             frames, p @ KITTI_LIKE_CAMERA_FROM_LIDAR, edge_offset=offset, distances=distances
@@ -86,7 +86,7 @@ def test_thin_beam_edges_are_unbiased_halfway_across_the_gap(thin_beam):
     """With a thin beam the true edge lies anywhere between the near ray and the far one: halfway across (offset
     0.5) the refinement lands within 1.2 cm and 0.1 degree of the truth from 5 cm / 1 degree starts, while the near
     points themselves (offset 0) narrow every silhouette by half a step and pull the lidar forward by over 1.5 cm
-    (measured, calib.json lidar_synthetic: 0.57 cm against z -2.2 cm)."""
+    (measured, calib.json lidar_synthetic: 0.48 cm against z -2.3 cm)."""
     half = _ends(thin_beam, 0.5)
     assert np.all(np.linalg.norm(half[:, :3], axis=1) < 1.2)
     assert np.all(np.linalg.norm(half[:, 3:], axis=1) < 0.1)
@@ -98,7 +98,7 @@ def test_thin_beam_edges_are_unbiased_halfway_across_the_gap(thin_beam):
 def test_wide_beam_edges_are_unbiased_at_the_near_point(wide_beam):
     """A beam half a step wide widens each near silhouette by half a step, which cancels the half step the near
     point sits inside it: offset 0.5 - b / step = 0.02, and the near points land within 1 cm and 0.1 degree
-    (measured 0.38 cm); the thin-beam offset 0.5 now pushes the lidar back by over 1.5 cm (measured z +2.7 cm)."""
+    (measured 0.29 cm); the thin-beam offset 0.5 now pushes the lidar back by over 1.5 cm (measured z +2.8 cm)."""
     near = _ends(wide_beam, 0.0)
     assert np.all(np.linalg.norm(near[:, :3], axis=1) < 1.0)
     assert np.all(np.linalg.norm(near[:, 3:], axis=1) < 0.1)
@@ -137,10 +137,10 @@ def test_edge_offset_moves_edge_points_across_the_gap(thin_beam):
 def test_restarts_on_the_street_all_end_in_one_minimum(thin_beam):
     """Four scenes pin the extrinsics down: from the start and 4 restarts 5 cm / 1 degree around it every end lies
     within 1.2 cm and 0.1 degree of the simulator's truth (the oracle), the ends spread less than 0.3 cm and
-    0.03 degree on every axis (measured 0.05 cm, 0.004 degree; on the two KITTI frames 1.29 cm, see
+    0.03 degree on every axis (measured 0.21 cm, 0.016 degree; on the two KITTI frames 0.08 cm, see
     test_calib_lidar), and the kept end is the cheapest, each end exactly what a refinement from its start gives."""
     start = equal_axis_perturbations(1, seed=7)[0] @ KITTI_LIKE_CAMERA_FROM_LIDAR
-    distances = [image_edge_distance(f.image) for f in thin_beam]
+    distances = [image_edge_distances(f.image) for f in thin_beam]
     seen = []
     est, info = refine_lidar_with_restarts(
         thin_beam, start, restarts=4, edge_offset=0.5, distances=distances, progress=seen.append

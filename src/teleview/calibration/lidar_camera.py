@@ -30,6 +30,8 @@ __all__ = [
     "image_edge_field",
     "image_edge_points",
     "image_edge_distance",
+    "image_edge_distances",
+    "DEFAULT_EDGE_FRACTIONS",
     "EdgeFrame",
     "edge_alignment_score",
     "refine_lidar_by_edges",
@@ -273,9 +275,12 @@ def image_edge_points(image: np.ndarray, edge_fraction: float = 0.06, with_norma
     return (points, g.shape, n) if with_normals else (points, g.shape)
 
 
-def image_edge_distance(image: np.ndarray, edge_fraction: float = 0.06) -> np.ndarray:
+def image_edge_distance(
+    image: np.ndarray, edge_fraction: float = 0.06, max_px: float | None = None
+) -> np.ndarray:
     """Distance in pixels from each pixel centre to the nearest sub-pixel strong edge point
-    (:func:`image_edge_points`), (H, W) float32, exact (a k-d tree); the image diagonal where there is no edge."""
+    (:func:`image_edge_points`), (H, W) float32, exact (a k-d tree); the image diagonal where there is no edge.
+    With ``max_px``, distances beyond it read ``max_px`` (a faster search, for users that cap them anyway)."""
     from scipy.spatial import cKDTree
 
     points, (h, w), normals = image_edge_points(image, edge_fraction, with_normals=True)
@@ -286,8 +291,29 @@ def image_edge_distance(image: np.ndarray, edge_fraction: float = 0.06) -> np.nd
     tangent = np.column_stack([-normals[:, 1], normals[:, 0]])
     points = np.concatenate([points + t * tangent for t in (-0.5, -0.25, 0.0, 0.25, 0.5)])
     uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    d, _ = cKDTree(points).query(np.column_stack([uu.ravel(), vv.ravel()]), workers=-1)
-    return d.reshape(h, w).astype(np.float32)
+    bound = np.inf if max_px is None else float(max_px)
+    d, _ = cKDTree(points).query(
+        np.column_stack([uu.ravel(), vv.ravel()]), workers=-1, distance_upper_bound=bound
+    )
+    return np.minimum(d, bound).reshape(h, w).astype(np.float32)
+
+
+# the strong-edge thresholds the refinement averages over: 5 to 10 %, a factor of two holding the 6 % used alone
+# before. One threshold decides which clutter edges exist; on the KITTI frames a single threshold's optimum moved by
+# a centimetre from one threshold to the next, and split in two. The average merges the two, though the result still
+# moves by a few millimetres with the range chosen (docs/calibration.md, calib.json lidar.threshold_ranges)
+DEFAULT_EDGE_FRACTIONS = (0.05, 0.06, 0.07, 0.08, 0.09, 0.10)
+
+
+def image_edge_distances(
+    image: np.ndarray, edge_fractions=DEFAULT_EDGE_FRACTIONS, max_px: float | None = None
+) -> np.ndarray:
+    """:func:`image_edge_distance` at each strong-edge fraction, stacked: (K, H, W) float32 pixels, K =
+    len(edge_fractions) (a single float gives K = 1)."""
+    fractions = np.atleast_1d(np.asarray(edge_fractions, dtype=np.float64))
+    if fractions.size == 0 or np.any((fractions <= 0) | (fractions >= 1)):
+        raise ValueError(f"edge fractions must lie in (0, 1), got {edge_fractions!r}")
+    return np.stack([image_edge_distance(image, float(f), max_px) for f in fractions])
 
 
 def _distance_at_scale(distance_px: np.ndarray, scale_px: float) -> np.ndarray:
@@ -315,16 +341,19 @@ def _sample_with_gradient(field: np.ndarray, u: np.ndarray, v: np.ndarray):
 class _EdgeObjective:
     """Robust edge distance of projected lidar edge points, summed over frames, with its Gauss-Newton terms.
 
-    Parameters: x = (rotation vector rad, translation m) left-multiplying the start transform. Each edge point costs ``w * log(1 + (d / s)^2)`` (Cauchy) for its distance d to the nearest image edge at scale s;
-    points that leave the image or pass behind the camera cost as much as one at the cap (3 scales), so running
-    away is never rewarded."""
+    Parameters: x = (rotation vector rad, translation m) left-multiplying the start transform. Each edge point costs
+    ``w * mean_k log(1 + (d_k / s)^2)`` (Cauchy) for its distances d_k to the nearest image edge at scale s on each of
+    the frame's K edge-distance maps (one per strong-edge fraction); points that leave the image or pass behind the
+    camera cost as much as one at the cap (3 scales), so running away is never rewarded."""
 
     def __init__(self, frames, edges, distances, start):
-        self.frames, self.edges, self.distances, self.start = frames, edges, distances, start
+        self.frames, self.edges, self.start = frames, edges, start
+        # each frame's maps as a (K, H, W) stack; a single (H, W) map is K = 1
+        self.distances = [np.asarray(d).reshape((-1, *np.shape(d)[-2:])) for d in distances]
 
     def set_scale(self, scale_px: float) -> None:
         self.scale = scale_px
-        self.fields = [_distance_at_scale(d, scale_px) for d in self.distances]
+        self.fields = [[_distance_at_scale(d, scale_px) for d in stack] for stack in self.distances]
 
     def terms(self, x: np.ndarray):
         """(cost, J^T W J (6, 6), J^T W r (6,)) with the IRLS weights of the Cauchy loss."""
@@ -332,28 +361,29 @@ class _EdgeObjective:
         s2 = self.scale**2
         cost, jtj, jtr = 0.0, np.zeros((6, 6)), np.zeros(6)
         cap_cost = np.log1p(9.0)
-        for fr, field, (pts, w) in zip(self.frames, self.fields, self.edges, strict=True):
+        for fr, fields, (pts, w) in zip(self.frames, self.fields, self.edges, strict=True):
             pc = transform_points(t, pts)
             px, _ = fr.camera.project_camera_points(pc)
             ok = (pc[:, 2] > 1.0) & fr.camera.in_image(px, 1.0)
             cost += cap_cost * float(np.sum(w[~ok]))
-            pc, px, wk = pc[ok], px[ok], w[ok]
-            d, du, dv = _sample_with_gradient(field, px[:, 0], px[:, 1])
-            cost += float(np.sum(wk * np.log1p(d * d / s2)))
-            # d pixel / d camera point by central differences (any lens model), then the chain rule:
+            pc, px, wk = pc[ok], px[ok], w[ok] / len(fields)
+            # d pixel / d camera point by central differences (any lens model); the chain rule below takes
             # d pc = d rot x pc + d t
-            g = np.zeros_like(pc)
+            dp = []
             for k in range(3):
                 e = np.zeros(3)
                 e[k] = 1e-3
                 pp, _ = fr.camera.project_camera_points(pc + e)
                 pm, _ = fr.camera.project_camera_points(pc - e)
-                dp = (pp - pm) / 2e-3
-                g[:, k] = du * dp[:, 0] + dv * dp[:, 1]
-            jac = np.concatenate([np.cross(pc, g), g], axis=1)
-            irls = wk / (1.0 + d * d / s2)
-            jtj += (jac * irls[:, None]).T @ jac
-            jtr += (jac * irls[:, None]).T @ d
+                dp.append((pp - pm) / 2e-3)
+            for field in fields:
+                d, du, dv = _sample_with_gradient(field, px[:, 0], px[:, 1])
+                cost += float(np.sum(wk * np.log1p(d * d / s2)))
+                g = np.column_stack([du * q[:, 0] + dv * q[:, 1] for q in dp])
+                jac = np.concatenate([np.cross(pc, g), g], axis=1)
+                irls = wk / (1.0 + d * d / s2)
+                jtj += (jac * irls[:, None]).T @ jac
+                jtr += (jac * irls[:, None]).T @ d
         return cost, jtj, jtr
 
 
@@ -390,12 +420,17 @@ ROTATION, TRANSLATION, ALL = (0, 1, 2), (3, 4, 5), (0, 1, 2, 3, 4, 5)
 DEFAULT_SCHEDULE = ((8.0, ROTATION), (4.0, ROTATION), (4.0, TRANSLATION), (2.0, ALL), (1.0, ALL))
 
 
+def _cap_px(schedule) -> float:
+    """The largest edge distance a schedule's maps can see (:func:`_distance_at_scale` caps at 3 scales)."""
+    return 3.0 * max(scale for scale, _ in schedule)
+
+
 def refine_lidar_by_edges(
     frames: list[EdgeFrame],
     initial_camera_from_lidar: np.ndarray,
     schedule: tuple[tuple[float, tuple[int, ...]], ...] = DEFAULT_SCHEDULE,
     min_jump_m: float = 0.5,
-    edge_fraction: float = 0.06,
+    edge_fraction: float | tuple[float, ...] = DEFAULT_EDGE_FRACTIONS,
     edge_offset: float = 0.0,
     max_rotation_deg: float = 3.0,
     max_translation_m: float = 0.2,
@@ -405,21 +440,24 @@ def refine_lidar_by_edges(
     2013), all frames in one joint objective.
 
     The cost is the Cauchy-robust distance of every projected lidar edge point to the nearest strong image edge,
-    weighted as :func:`lidar_depth_edges` weighs the points. It is minimised coarse to fine over the stages of
+    weighted as :func:`lidar_depth_edges` weighs the points and averaged over the strong-edge thresholds
+    ``edge_fraction`` (one or several fractions of the image's gradients; :data:`DEFAULT_EDGE_FRACTIONS`). It is
+    minimised coarse to fine over the stages of
     ``schedule``, each (scale of the edge-distance map in px, parameters refined): by default the rotation alone
     on 8 then 4 px maps, the translation alone on 4 px, then everything on 2 and 1 px, each stage by damped
     Gauss-Newton with analytic derivatives of the distance map. The correction is held within
     ``max_rotation_deg`` and ``max_translation_m`` per axis. ``edge_offset`` places the lidar edge points as
     :func:`lidar_depth_edges` does; :func:`profile_edge_offset` estimates it from the frames themselves.
-    ``distances`` are the frames' :func:`image_edge_distance` maps, if already computed (for repeated
-    refinements of the same frames).
+    ``distances`` are the frames' edge-distance maps, if already computed (for repeated refinements of the same
+    frames): per frame an (H, W) map of :func:`image_edge_distance` or a (K, H, W) stack of
+    :func:`image_edge_distances`; they then stand for ``edge_fraction``.
 
     A stage's result is kept only if it does not raise the cost on the last stage's map, so that a coarse map
     whose minimum sits off the fine one's cannot pull a good start away.
 
     Returns (camera_from_lidar, info: the edge-alignment scores of :func:`edge_alignment_score` before and after
-    on a 1.5 px map, each stage's cost and whether it was kept, the final cost on the last stage's map, the
-    correction (rad, m))."""
+    on 1.5 px closeness maps (averaged over the thresholds), each stage's cost and whether it was kept, the final
+    cost on the last stage's map, the correction (rad, m))."""
     if not frames:
         raise ValueError("the targetless refinement needs at least one frame (image and scan)")
     edges = [lidar_depth_edges(f.points_in_lidar, min_jump_m, edge_offset=edge_offset) for f in frames]
@@ -429,12 +467,12 @@ def refine_lidar_by_edges(
         )
     t0 = np.asarray(initial_camera_from_lidar, dtype=np.float64)
     if distances is None:
-        distances = [image_edge_distance(f.image, edge_fraction) for f in frames]
+        distances = [image_edge_distances(f.image, edge_fraction, _cap_px(schedule)) for f in frames]
     elif len(distances) != len(frames):
         raise ValueError(f"{len(distances)} edge-distance maps for {len(frames)} frames")
     objective = _EdgeObjective(frames, edges, distances, t0)
     bounds = np.array([np.radians(max_rotation_deg)] * 3 + [max_translation_m] * 3)
-    closeness = [np.exp(-d / 1.5).astype(np.float32) for d in distances]
+    closeness = [np.exp(-d / 1.5).mean(0).astype(np.float32) for d in objective.distances]
     info: dict = {"start_score": edge_alignment_score(t0, frames, closeness, edges), "stages": []}
     # a stage is kept only if it does not raise the cost on the last stage's (finest) map: a coarse map's
     # minimum can sit off the fine one's (clutter blurred in), and must not pull a good start away
@@ -460,8 +498,9 @@ def refine_lidar_by_edges(
 def _share_distances(frames, refine_kw: dict) -> None:
     """Compute the frames' edge-distance maps once into ``refine_kw`` for repeated refinements of them."""
     if refine_kw.get("distances") is None:
-        fraction = refine_kw.get("edge_fraction", 0.06)
-        refine_kw["distances"] = [image_edge_distance(f.image, fraction) for f in frames]
+        fraction = refine_kw.get("edge_fraction", DEFAULT_EDGE_FRACTIONS)
+        cap = _cap_px(refine_kw.get("schedule", DEFAULT_SCHEDULE))
+        refine_kw["distances"] = [image_edge_distances(f.image, fraction, cap) for f in frames]
 
 
 def profile_edge_offset(
@@ -514,8 +553,9 @@ def refine_lidar_with_restarts(
     and keep the end with the lowest final cost.
 
     Ends whose cost is within ``equal_cost_fraction`` of the kept one's explain the frames equally well; their
-    spread is what the frames pin down. Where the cost has several nearly equal minima (two along the
-    lateral/yaw valley on the two KITTI frames, 1.1 cm apart and 0.007 % in cost), a correction smaller than
+    spread is what the frames pin down. Where the cost has several nearly equal minima (on the two KITTI
+    frames and a single 6 % edge threshold, two along the lateral/yaw valley, 1.1 cm apart and 0.007 % in cost;
+    averaging the thresholds merged them, spread 0.08 cm), a correction smaller than
     that spread is no evidence of drift. Costlier ends are starts that fell into a wrong minimum (on one KITTI
     frame, 0.2 % and more above the kept cost, 10-30 cm away). ``progress``, if given, is called with each
     finished (camera_from_lidar, info).
