@@ -521,6 +521,56 @@ def bench_edge_scene() -> dict:
     return out
 
 
+def plot_kitti_ends(lidar: dict, path: Path) -> Path:
+    """Where the refinement ends on KITTI, from calib.json's ``lidar`` payload: lateral against forward error of
+    every start (equal-axis and random), on the default thresholds and on the single 6 % one, with the issue's
+    2 cm circle around the published extrinsics."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6), sharex=True, sharey=True)
+    sets = (
+        ("averaged over 5-10 % (default)", lidar),
+        ("6 % alone (baseline)", lidar["baseline_single_threshold"]),
+    )
+    for ax, (title, block) in zip(axes, sets, strict=True):
+        for key, marker, label in (
+            ("equal_axis", "o", "8 equal-axis starts"),
+            ("random_direction", "^", "6 random"),
+        ):
+            trials = block[key]["trials"]
+            ends = np.array([t["end_axis_cm"] for t in trials])
+            starts = np.array([t["start_axis_cm"] for t in trials])
+            ax.scatter(starts[:, 0], starts[:, 2], marker=marker, facecolors="none", edgecolors="0.6", s=30)
+            ax.scatter(
+                ends[:, 0],
+                ends[:, 2],
+                marker=marker,
+                s=36,
+                label=f"{label}: {block[key]['met_in']} within 2 cm",
+            )
+        ax.add_patch(plt.Circle((0, 0), 2.0, fill=False, ls="--", color="tab:red"))
+        ax.plot(0, 0, "k+", ms=12)
+        ax.set_title(title)
+        ax.set_xlabel("lateral error x (cm, camera frame)")
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower left", fontsize=8)
+    axes[0].set_ylabel("forward error z (cm)")
+    axes[0].set_xlim(-3.5, 3.5)
+    axes[0].set_ylim(-3.5, 3.5)
+    fig.suptitle(
+        "KITTI targetless refinement: ends (filled) from 5 cm / 1 deg starts (grey, some beyond the axes)\n"
+        "dashed: 2 cm in x-z; the goal is on the 3-D error, and the vertical y adds 0.5-0.9 cm"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def refine_truth_score(frames, ref) -> float:
     """Edge-alignment score (1.5 px closeness map) at the published extrinsics, for comparison with the ends."""
     from teleview.calibration.lidar_camera import (
@@ -561,6 +611,7 @@ def main() -> None:
         if args.lidar_only:
             payload["lidar"] = bench_lidar(args.data, args.lidar_trials)
             payload["lidar"]["environment"] = env
+            plot_kitti_ends(payload["lidar"], RESULTS / "calib_kitti_ends.png")
             payload["lidar_synthetic"] = bench_edge_scene()
             print(
                 "lidar",
@@ -579,6 +630,7 @@ def main() -> None:
     print("dolly", payload["dolly"]["ratios_free_over_rig"], payload["dolly"]["uncertainty_vs_monte_carlo"])
     if not args.skip_lidar:
         payload["lidar"] = bench_lidar(args.data, args.lidar_trials)
+        plot_kitti_ends(payload["lidar"], RESULTS / "calib_kitti_ends.png")
         payload["lidar_synthetic"] = bench_edge_scene()
         print(
             "lidar", payload["lidar"]["equal_axis"]["met_in"], payload["lidar"]["random_direction"]["met_in"]
