@@ -442,10 +442,9 @@ def refine_lidar_by_edges(
     The cost is the Cauchy-robust distance of every projected lidar edge point to the nearest strong image edge,
     weighted as :func:`lidar_depth_edges` weighs the points and averaged over the strong-edge thresholds
     ``edge_fraction`` (one or several fractions of the image's gradients; :data:`DEFAULT_EDGE_FRACTIONS`). It is
-    minimised coarse to fine over the stages of
-    ``schedule``, each (scale of the edge-distance map in px, parameters refined): by default the rotation alone
-    on 8 then 4 px maps, the translation alone on 4 px, then everything on 2 and 1 px, each stage by damped
-    Gauss-Newton with analytic derivatives of the distance map. The correction is held within
+    minimised coarse to fine over the stages of ``schedule``, each (scale of the edge-distance map in px,
+    parameters refined): by default the rotation alone on 8 then 4 px maps, the translation alone on 4 px, then
+    everything on 2 and 1 px, each stage by damped Gauss-Newton with analytic derivatives of the distance map. The correction is held within
     ``max_rotation_deg`` and ``max_translation_m`` per axis. ``edge_offset`` places the lidar edge points as
     :func:`lidar_depth_edges` does; :func:`profile_edge_offset` estimates it from the frames themselves.
     ``distances`` are the frames' edge-distance maps, if already computed (for repeated refinements of the same
@@ -553,11 +552,11 @@ def refine_lidar_with_restarts(
     and keep the end with the lowest final cost.
 
     Ends whose cost is within ``equal_cost_fraction`` of the kept one's explain the frames equally well; their
-    spread is what the frames pin down. Where the cost has several nearly equal minima (on the two KITTI
-    frames and a single 6 % edge threshold, two along the lateral/yaw valley, 1.1 cm apart and 0.007 % in cost;
-    averaging the thresholds merged them, spread 0.08 cm), a correction smaller than
-    that spread is no evidence of drift. Costlier ends are starts that fell into a wrong minimum (on one KITTI
-    frame, 0.2 % and more above the kept cost, 10-30 cm away). ``progress``, if given, is called with each
+    spread is what the frames pin down. Where the cost has several nearly equal minima (on the two KITTI frames
+    and a single 6 % edge threshold, two along the lateral/yaw valley, 1.1 cm apart and 0.007 % in cost;
+    averaging the thresholds merged them, spread 0.08 cm), a correction smaller than that spread is no evidence
+    of drift. Costlier ends are starts that fell into a wrong minimum (on KITTI frame 0 alone, 0.15 % and more
+    above the kept cost, 10-26 cm away). ``progress``, if given, is called with each
     finished (camera_from_lidar, info).
 
     Returns (camera_from_lidar of the kept end, its info from :func:`refine_lidar_by_edges` plus ``ends``: per
