@@ -122,9 +122,8 @@ def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
     and closer than the perturbation on every translation and rotation axis.
 
     Measured (benchmarks/results/calib.json, lidar.equal_axis): 1.89-1.94 cm (median 1.92) and 0.12 degrees, all
-    at about (-1.5, 0.7, 0.95) cm. The margin under 2 cm is
-    small and rests on the range of strong-edge thresholds averaged over: calib.json lidar.threshold_ranges lists
-    every range tried (1.5-2.3 cm). On the single 6 % threshold (the baseline, lidar.baseline_single_threshold)
+    at about (-1.5, 0.7, 0.95) cm. The margin under 2 cm is small and rests on the range of strong-edge thresholds
+    averaged over: calib.json lidar.threshold_ranges lists every range tried (1.5-2.3 cm). On the single 6 % threshold (the baseline, lidar.baseline_single_threshold)
     the ends fell into two optima, 1.82-2.44 cm, 6 of 8 under 2 cm."""
     from teleview.calibration.lidar_camera import (
         equal_axis_perturbations,
@@ -148,6 +147,7 @@ def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
         assert np.all(np.abs(err_t) < np.abs(start_t)), (err_t, start_t)
         assert np.all(np.abs(err_r) < np.abs(start_r)), (err_r, start_r)
         assert np.linalg.norm(err_r) < 0.3
+        assert abs(err_t[1]) < 0.01  # vertical
         assert np.linalg.norm(err_t) < 0.02, err_t
         assert info["final_score"] > info["start_score"]
 
