@@ -235,6 +235,7 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
     from teleview.calibration.lidar_camera import (
         EdgeFrame,
         equal_axis_perturbations,
+        image_edge_distances,
         pose_difference,
         pose_errors_by_axis,
         refine_lidar_by_edges,
@@ -308,23 +309,25 @@ def bench_lidar(data_dir: Path, trials: int) -> dict:
         )
     from teleview.calibration.lidar_camera import profile_edge_offset
 
+    # the default thresholds' distance maps, once for every refinement below that does not time itself
+    stacks = [image_edge_distances(f.image, max_px=24.0) for f in frames]
     start = equal_axis_perturbations(8, seed=7)[0] @ ref
-    best, est, _, rows = profile_edge_offset(frames, start)
+    best, est, _, rows = profile_edge_offset(frames, start, distances=stacks)
     profile_end = _end_error(est, ref)
     # the profile's offset from every equal-axis start: one optimum or several?
     at_best = []
     for p in equal_axis_perturbations(8, seed=7):
-        e, info = refine_lidar_by_edges(frames, p @ ref, edge_offset=best)
+        e, info = refine_lidar_by_edges(frames, p @ ref, edge_offset=best, distances=stacks)
         at_best.append({**_end_error(e, ref), "cost": info["cost"]})
     restarts = {}
     for off in (0.0, best):
-        e, info = refine_lidar_with_restarts(frames, ref, restarts=8, edge_offset=off)
+        e, info = refine_lidar_with_restarts(frames, ref, restarts=8, edge_offset=off, distances=stacks)
         restarts[f"offset {off:g}"] = _restart_summary(e, info, ref)
     single = {}
     for i, name in enumerate(("object/000000", "object/000001")):
         ends = []
         for p in [np.eye(4), *equal_axis_perturbations(8, seed=7)]:
-            e, _ = refine_lidar_by_edges(frames[i : i + 1], p @ ref)
+            e, _ = refine_lidar_by_edges(frames[i : i + 1], p @ ref, distances=stacks[i : i + 1])
             ends.append(_end_error(e, ref))
         single[name] = {"from_published": ends[0], "from_equal_axis": ends[1:]}
     # the baseline: the cost on one strong-edge threshold, 6 % (the default before the thresholds were averaged)
@@ -388,7 +391,7 @@ def _threshold_ranges(frames, ref) -> list[dict]:
     the published pose (restarts seeded apart from the test starts), i.e. where the cost's minimum lies."""
     from teleview.calibration.lidar_camera import (
         equal_axis_perturbations,
-        image_edge_distances,
+        image_edge_distance,
         pose_errors_by_axis,
         refine_lidar_by_edges,
         refine_lidar_with_restarts,
@@ -399,7 +402,7 @@ def _threshold_ranges(frames, ref) -> list[dict]:
     def stack(fractions):
         for f in fractions:
             if f not in maps:
-                maps[f] = [image_edge_distances(fr.image, f, 24.0)[0] for fr in frames]
+                maps[f] = [image_edge_distance(fr.image, f, 24.0) for fr in frames]
         return [np.stack([maps[f][i] for f in fractions]) for i in range(len(frames))]
 
     out = []
@@ -450,6 +453,8 @@ def bench_edge_scene() -> dict:
     from teleview.calibration.edge_scene import edge_scene, render_edge_frame
     from teleview.calibration.lidar_camera import (
         equal_axis_perturbations,
+        image_edge_distance,
+        image_edge_distances,
         pose_errors_by_axis,
         profile_edge_offset,
         refine_lidar_by_edges,
@@ -458,12 +463,14 @@ def bench_edge_scene() -> dict:
     out = {}
     for name, b in (("thin", 0.0), ("wide_1.5mrad", 1.5e-3)):
         frames = [render_edge_frame(edge_scene(s), seed=100 + s, beam_halfwidth_rad=b) for s in range(4)]
+        stacks = [image_edge_distances(f.image, max_px=24.0) for f in frames]
+        single = [image_edge_distance(f.image, 0.06, 24.0) for f in frames]
         model = 0.5 - b / np.radians(0.18)
         cases = {}
         for label, off in (("0", 0.0), ("0.5", 0.5), ("model", model)):
             ends = []
             for p in equal_axis_perturbations(4, seed=7):
-                est, _ = refine_lidar_by_edges(frames, p @ truth, edge_offset=off)
+                est, _ = refine_lidar_by_edges(frames, p @ truth, edge_offset=off, distances=stacks)
                 ends.append(_end_error(est, truth))
             cases[label] = {
                 "offset": off,
@@ -476,7 +483,7 @@ def bench_edge_scene() -> dict:
         for label, off in (("0", 0.0), ("0.5", 0.5)):
             ends = [
                 _end_error(
-                    refine_lidar_by_edges(frames, p @ truth, edge_offset=off, edge_fraction=0.06)[0], truth
+                    refine_lidar_by_edges(frames, p @ truth, edge_offset=off, distances=single)[0], truth
                 )
                 for p in equal_axis_perturbations(4, seed=7)
             ]
@@ -485,7 +492,9 @@ def bench_edge_scene() -> dict:
                 "max_cm": max(e["cm"] for e in ends),
                 "ends": ends,
             }
-        best, est, _, rows = profile_edge_offset(frames, equal_axis_perturbations(1, seed=7)[0] @ truth)
+        best, est, _, rows = profile_edge_offset(
+            frames, equal_axis_perturbations(1, seed=7)[0] @ truth, distances=stacks
+        )
         et, _ = pose_errors_by_axis(est, truth)
         cases["profile"] = {
             "model_offset": model,

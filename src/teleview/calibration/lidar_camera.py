@@ -420,9 +420,11 @@ ROTATION, TRANSLATION, ALL = (0, 1, 2), (3, 4, 5), (0, 1, 2, 3, 4, 5)
 DEFAULT_SCHEDULE = ((8.0, ROTATION), (4.0, ROTATION), (4.0, TRANSLATION), (2.0, ALL), (1.0, ALL))
 
 
-def _cap_px(schedule) -> float:
-    """The largest edge distance a schedule's maps can see (:func:`_distance_at_scale` caps at 3 scales)."""
-    return 3.0 * max(scale for scale, _ in schedule)
+def _distance_stacks(frames, edge_fraction, schedule) -> list[np.ndarray]:
+    """Each frame's :func:`image_edge_distances`, capped at the largest distance the schedule's maps can see
+    (:func:`_distance_at_scale` caps at 3 scales)."""
+    cap = 3.0 * max(scale for scale, _ in schedule)
+    return [image_edge_distances(f.image, edge_fraction, cap) for f in frames]
 
 
 def refine_lidar_by_edges(
@@ -466,7 +468,7 @@ def refine_lidar_by_edges(
         )
     t0 = np.asarray(initial_camera_from_lidar, dtype=np.float64)
     if distances is None:
-        distances = [image_edge_distances(f.image, edge_fraction, _cap_px(schedule)) for f in frames]
+        distances = _distance_stacks(frames, edge_fraction, schedule)
     elif len(distances) != len(frames):
         raise ValueError(f"{len(distances)} edge-distance maps for {len(frames)} frames")
     objective = _EdgeObjective(frames, edges, distances, t0)
@@ -497,9 +499,11 @@ def refine_lidar_by_edges(
 def _share_distances(frames, refine_kw: dict) -> None:
     """Compute the frames' edge-distance maps once into ``refine_kw`` for repeated refinements of them."""
     if refine_kw.get("distances") is None:
-        fraction = refine_kw.get("edge_fraction", DEFAULT_EDGE_FRACTIONS)
-        cap = _cap_px(refine_kw.get("schedule", DEFAULT_SCHEDULE))
-        refine_kw["distances"] = [image_edge_distances(f.image, fraction, cap) for f in frames]
+        refine_kw["distances"] = _distance_stacks(
+            frames,
+            refine_kw.get("edge_fraction", DEFAULT_EDGE_FRACTIONS),
+            refine_kw.get("schedule", DEFAULT_SCHEDULE),
+        )
 
 
 def profile_edge_offset(
