@@ -56,9 +56,9 @@ def test_object_source_yields_real_frames_and_scans(data_dir):
         assert isinstance(scan, Scan) and scan.points.dtype == np.float32
         np.testing.assert_array_equal(scan.points, raw[:, :3])
         np.testing.assert_array_equal(scan.intensity, raw[:, 3])
-        # each frame's rig has that frame's image size and calibration
+        # each frame's rig has that frame's image size and calibration, and the frame carries it
         rig = src.rig_at(k)
-        assert rig.camera("cam2").size == (frame.width, frame.height)
+        assert frame.rig is rig and rig.camera("cam2").size == (frame.width, frame.height)
         expected = kitti_object_rig(root / "calib" / f"{fid}.txt")
         np.testing.assert_array_equal(
             rig.lidar("velodyne").rig_from_lidar, expected.lidar("velodyne").rig_from_lidar
@@ -67,6 +67,9 @@ def test_object_source_yields_real_frames_and_scans(data_dir):
         line for line in (root / "calib" / "000001.txt").read_text().splitlines() if line.startswith("P2:")
     )
     np.testing.assert_array_equal(src.calib_at(1).P[2], np.array(p2.split()[1:], dtype=float).reshape(3, 4))
+    # the rig holds what the source delivers: the folder has image_2 only, though the calib describes four cameras
+    assert src.rig is src.rig_at(0)
+    assert list(src.rig.cameras) == ["cam2"] and list(src.rig.lidars) == ["velodyne"]
 
 
 def _object_root(tmp_path: Path, n: int = 2, size=(64, 20)) -> Path:
@@ -98,6 +101,31 @@ def test_object_source_synthetic_order_and_cameras(tmp_path):
     last = [s for s in KittiObjectSource(root, cameras=("cam3",), lidar=False)][-1]
     np.testing.assert_array_equal(last.image, img)
     assert src.rig.camera("cam2").size == (64, 20)
+    assert list(src.rig.cameras) == ["cam2", "cam3"] and list(src.rig.lidars) == ["velodyne"]
+    images_only = KittiObjectSource(root, cameras=("cam3",), lidar=False)
+    assert list(images_only.rig.cameras) == ["cam3"] and images_only.rig.lidars == {}
+    assert all(f.rig is images_only.rig_at(f.seq) for f in images_only)
+
+
+def test_frame_rig_must_describe_the_frame(tmp_path):
+    root = _object_root(tmp_path, n=1)
+    rig = KittiObjectSource(root).rig
+    image = np.zeros((20, 64, 3), np.uint8)
+    assert Frame(image, "cam2", 0, 0, rig=rig).rig is rig
+    assert Frame(image, "cam2", 0, 0).rig is None
+    with pytest.raises(SensorDataError, match=r"image is 63x20, its rig 'kitti-object-000000' says 64x20"):
+        Frame(image[:, :63], "cam2", 0, 0, rig=rig)
+    with pytest.raises(SensorDataError, match=r"its rig 'kitti-object-000000' has no camera 'cam0'"):
+        Frame(image, "cam0", 0, 0, rig=rig)
+    with pytest.raises(SensorDataError, match=r"rig must be a teleview.rig.Rig or None, got str"):
+        Frame(image, "cam2", 0, 0, rig="rig.toml")
+
+
+def test_object_frame_whose_cameras_differ_in_size_is_refused(tmp_path):
+    root = _object_root(tmp_path, n=1)
+    cv2.imwrite(str(root / "image_3" / "000000.png"), np.zeros((21, 64, 3), np.uint8))
+    with pytest.raises(SensorDataError, match=r"image_3/000000\.png: 64x21 pixels, but frame 000000's first"):
+        list(KittiObjectSource(root))
 
 
 def test_object_source_bad_input(tmp_path):
@@ -174,6 +202,7 @@ def test_raw_source_order_times_and_content(data_dir, tmp_path):
         and not src.rig.camera("cam2").has_distortion
     )
     assert [s.name for s in src.streams()] == ["cam0", "cam1", "cam2", "cam3", "velodyne"]
+    assert list(src.rig.cameras) == ["cam0", "cam1", "cam2", "cam3"] and list(src.rig.lidars) == ["velodyne"]
     samples = list(src)
     assert len(samples) == 5 * N_RAW
 

@@ -112,7 +112,8 @@ def test_kitti_object_spec_and_recording_replays_real_frames_exactly(data_dir, t
     assert "wrote" in proc.stdout and "4 samples (cam2 2, velodyne 2)" in proc.stdout
     with open_source(str(out)) as replay:
         got = list(replay)
-        assert set(replay.rig.cameras) == {"cam0", "cam1", "cam2", "cam3"}
+        # the rig holds the sensors the source delivers: the folder has image_2 only
+        assert set(replay.rig.cameras) == {"cam2"} and set(replay.rig.lidars) == {"velodyne"}
         np.testing.assert_array_equal(
             replay.rig.camera("cam2").K, open_source(f"kitti:{root}").rig.camera("cam2").K
         )
@@ -140,6 +141,8 @@ def test_kitti_raw_spec_finds_calibration_beside_or_given(data_dir, tmp_path):
     assert isinstance(src, KittiRawSource)
     frames = list(src)
     assert len(frames) == 2 and frames[1].capture_ns > frames[0].capture_ns
+    # the rig holds the sensors the drive has: camera 2, no velodyne_points/ folder, so no lidar
+    assert list(src.rig.cameras) == ["cam2"] and src.rig.lidars == {}
     for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt"):
         shutil.copy(calib / name, date_dir / name)
     assert isinstance(open_source(f"kitti:{drive}"), KittiRawSource)  # the date folder above the drive

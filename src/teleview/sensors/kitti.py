@@ -7,7 +7,8 @@ reflectance) in capture-time order. Camera ``image_0N`` is rig camera ``camN``; 
 - :class:`KittiObjectSource` ``(root)``: ``root/calib/*.txt``, ``image_2/*.png``, ``velodyne/*.bin`` and, where present,
   ``image_3/``, ``image_0/``, ``image_1/``. The benchmark's frames are unrelated snapshots without times: frame k
   (k-th in name order) is given capture time ``k * 100 ms`` (KITTI's 10 Hz) and every sensor of a frame the same
-  time (scan first). Each frame has its own calibration: :meth:`KittiObjectSource.rig_at`; ``rig`` is frame 0's.
+  time (scan first). Each frame has its own calibration and image size: :meth:`KittiObjectSource.rig_at`, and each
+  :class:`Frame` carries it (``Frame.rig``, one Rig object per frame index); ``rig`` is frame 0's.
 - :class:`KittiRawSource` ``(drive_dir, calib_dir)``: ``image_0N/data/*.png`` with ``image_0N/timestamps.txt``,
   ``velodyne_points/data/*.bin`` with ``timestamps_start.txt`` (sweep start, the scan's ``capture_ns``),
   ``timestamps_end.txt`` and ``timestamps.txt`` (the moment the laser faces forward and the cameras fire).
@@ -16,6 +17,9 @@ reflectance) in capture-time order. Camera ``image_0N`` is rig camera ``camN``; 
   azimuth: the HDL-64E turns clockwise seen from above, starting facing backwards, so a point at azimuth ``phi``
   (``atan2(y, x)``) was measured at ``start + (end - start) * (pi - phi) / (2 pi)`` (forward = mid-sweep, which is
   where KITTI's ``timestamps.txt`` lies).
+
+A source's rig holds the sensors it delivers: the cameras whose ``image_N`` folders it reads and the ``velodyne``
+when it reads scans (KITTI's calibration files describe all four cameras, most folders hold ``image_2`` only).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import calendar
 import datetime
 import heapq
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -112,6 +116,15 @@ def read_kitti_timestamps(path: str | Path) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
+def _delivered(rig: Rig, cameras: list[str], lidar: bool) -> Rig:
+    """``rig`` cut down to the sensors a source delivers."""
+    return replace(
+        rig,
+        cameras={n: rig.cameras[n] for n in cameras},
+        lidars=dict(rig.lidars) if lidar else {},
+    )
+
+
 def _heap_source_read(src) -> Sample | None:
     if not src._heap:
         src.finished = True
@@ -160,6 +173,7 @@ class KittiObjectSource(Source):
                     f"{self.root / 'velodyne' / (fid + '.bin')}: missing (calib/{fid}.txt has no scan)"
                 )
         self._calibs: dict[str, KittiObjectCalib] = {}
+        self._rigs: dict[int, Rig] = {}
         self.rig = self.rig_at(0)
         self._heap: list = []
         for k, fid in enumerate(self.frame_ids):
@@ -184,21 +198,34 @@ class KittiObjectSource(Source):
         return self._calibs[fid]
 
     def rig_at(self, index: int) -> Rig:
-        """Frame ``index``'s rig (each object-benchmark frame has its own calibration and image size)."""
-        fid = self.frame_ids[index]
-        size = None
-        for c in self.camera_names or ["cam2"]:
-            size = png_size(self._image_path(c, fid))
-            if size:
-                break
-        return kitti_object_rig(self.calib_at(index), image_size=size)
+        """Frame ``index``'s rig (each object-benchmark frame has its own calibration and image size), with the
+        cameras and lidar this source delivers; the same object every call, and the one the frame carries."""
+        if index not in self._rigs:
+            fid = self.frame_ids[index]
+            size = None
+            for c in self.camera_names or ["cam2"]:
+                size = png_size(self._image_path(c, fid))
+                if size:
+                    break
+            full = kitti_object_rig(self.calib_at(index), image_size=size)
+            self._rigs[index] = _delivered(full, self.camera_names, self.has_lidar)
+        return self._rigs[index]
 
     def _scan(self, k: int, fid: str, t: int) -> Scan:
         pts, refl = read_velodyne_bin(self.root / "velodyne" / f"{fid}.bin")
         return Scan(points=pts, lidar="velodyne", capture_ns=t, seq=k, intensity=refl)
 
     def _frame(self, camera: str, k: int, fid: str, t: int) -> Frame:
-        return Frame(read_image_rgb(self._image_path(camera, fid)), camera, t, k)
+        path = self._image_path(camera, fid)
+        image = read_image_rgb(path)
+        rig = self.rig_at(k)
+        size = rig.camera(camera).size
+        if (image.shape[1], image.shape[0]) != size:
+            raise SensorDataError(
+                f"{path}: {image.shape[1]}x{image.shape[0]} pixels, but frame {fid}'s first camera image is "
+                f"{size[0]}x{size[1]}; every camera of one frame must have the same size"
+            )
+        return Frame(image, camera, t, k, rig=rig)
 
     def read(self, timeout_s: float | None = None) -> Sample | None:
         return _heap_source_read(self)
@@ -290,13 +317,19 @@ class KittiRawSource(Source):
                 elif size == cam.size:
                     rectified = False
         self.rectified = rectified
-        self.rig = kitti_raw_rig(calib, rectified=rectified)
-        self._heap = []
-        for order, s in enumerate(self._streams):
-            if s.kind == "camera" and s.name not in self.rig.cameras:
+        full = kitti_raw_rig(calib, rectified=rectified)
+        for s in self._streams:
+            if s.kind == "camera" and s.name not in full.cameras:
                 raise RigError(
                     f"{calib.folder}: camera {s.name} has images in {self.drive_dir} but no calibration"
                 )
+        self.rig = _delivered(
+            full,
+            [s.name for s in self._streams if s.kind == "camera"],
+            any(s.kind == "lidar" for s in self._streams),
+        )
+        self._heap = []
+        for order, s in enumerate(self._streams):
             for k, t in enumerate(s.times_ns):
                 self._heap.append((int(t), order, k, lambda s=s, k=k: self._load(s, k)))
         heapq.heapify(self._heap)

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from teleview.rig import Rig
+
 __all__ = ["Frame", "Scan", "StreamInfo", "SensorDataError"]
 
 
@@ -22,12 +24,18 @@ def _freeze(a: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Frame:
-    """One camera image: (H, W, 3) uint8 RGB, the camera's name, capture time (ns, rig clock), sequence number."""
+    """One camera image: (H, W, 3) uint8 RGB, the camera's name, capture time (ns, rig clock), sequence number.
+
+    ``rig``: the rig this frame was captured with, where a source's calibration or image size changes from frame to
+    frame (each KITTI object-benchmark frame has its own); it holds the cameras' models at this frame and the
+    lidars' poses for the scan of the same instant. ``None`` (every other source): the source's ``rig``.
+    """
 
     image: np.ndarray
     camera: str
     capture_ns: int
     seq: int
+    rig: Rig | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         img = np.asarray(self.image)
@@ -39,6 +47,23 @@ class Frame:
         object.__setattr__(self, "image", _freeze(img))
         object.__setattr__(self, "capture_ns", int(self.capture_ns))
         object.__setattr__(self, "seq", int(self.seq))
+        if self.rig is not None:
+            if not isinstance(self.rig, Rig):
+                raise SensorDataError(
+                    f"frame {self.seq} of camera {self.camera!r}: rig must be a teleview.rig.Rig or None, "
+                    f"got {type(self.rig).__name__}"
+                )
+            if self.camera not in self.rig.cameras:
+                raise SensorDataError(
+                    f"frame {self.seq} of camera {self.camera!r}: its rig {self.rig.name!r} has no camera "
+                    f"{self.camera!r} (it has {sorted(self.rig.cameras)})"
+                )
+            size = self.rig.camera(self.camera).size
+            if size != (img.shape[1], img.shape[0]):
+                raise SensorDataError(
+                    f"frame {self.seq} of camera {self.camera!r}: image is {img.shape[1]}x{img.shape[0]}, its "
+                    f"rig {self.rig.name!r} says {size[0]}x{size[1]}"
+                )
 
     @property
     def sensor(self) -> str:
