@@ -288,3 +288,72 @@ def test_depth_is_completed_once_per_scan_unless_asked_per_frame(drift):
     # a new scan is completed again
     nxt = per_scan.process(f5, drift.lidar_scan(1))
     assert nxt.depths["cam_b"] is not first.depths["cam_b"]
+
+
+def _with_rig(frames: dict, rig) -> dict:
+    return {n: Frame(f.image, f.camera, f.capture_ns, f.seq, rig=rig) for n, f in frames.items()}
+
+
+def test_a_frame_with_its_own_rig_retargets_the_pipeline(drift):
+    """Frames that carry another rig (Frame.rig: per-frame calibration and size, as KITTI object frames) re-target
+    the pipeline. Oracle: a pipeline made for that rig from the start, on the same frames and scan."""
+    sim = pytest.importorskip("teleview.sim")
+    other = sim.MineDrift(sim.SimConfig(seed=0).with_camera_size(240, 136).with_lidar(columns=512))
+    pipe = ViewPipeline(drift.rig, PipelineConfig(threads=1), warm_up=False)
+    assert pipe.process(_frames(drift, 0), drift.lidar_scan(0)).augmented.shape == (H, W, 3)
+    frames, scan = _with_rig(_frames(other, 0), other.rig), other.lidar_scan(0)
+    res = pipe.process(frames, scan)
+    assert pipe.rig is other.rig and pipe.rig_changes == 1 and res.counts["rig_changed"] == 1
+    assert res.flags == [] and res.augmented.shape == (136, 240, 3)
+    assert pipe.novel_cameras["behind"].size == (120, 68)
+    fresh = ViewPipeline(other.rig, PipelineConfig(threads=1), warm_up=False).process(frames, scan)
+    np.testing.assert_array_equal(res.augmented, fresh.augmented)
+    for name in ("cam_a", "cam_b"):
+        np.testing.assert_array_equal(res.depths[name], fresh.depths[name])
+    for name in ("behind", "between"):
+        np.testing.assert_array_equal(res.novel[name], fresh.novel[name])
+    # the same rig again: no change; a camera's frame still carrying the old rig is left out, and said so
+    again = pipe.process(frames, None)
+    assert "rig_changed" not in again.counts and pipe.rig_changes == 1
+    mixed = dict(frames, cam_b=drift.camera_frame("cam_b", 1))
+    mixed["cam_b"] = Frame(mixed["cam_b"].image, "cam_b", 0, 1, rig=drift.rig)
+    out = pipe.process(mixed, None)
+    assert pipe.rig is other.rig
+    assert any(f.startswith("other_rig_frame: cam_b") for f in out.flags), out.flags
+
+
+def test_a_frame_rig_the_pipeline_cannot_use_is_flagged_and_the_old_rig_kept(drift):
+    from teleview.rig import Rig
+
+    pipe = ViewPipeline(drift.rig, PipelineConfig(threads=1), warm_up=False)
+    no_lidar = Rig("no-lidar", dict(drift.rig.cameras))
+    res = pipe.process(_with_rig(_frames(drift, 0), no_lidar), drift.lidar_scan(0))
+    assert pipe.rig is drift.rig and pipe.errors == {"rig": 1}
+    assert any(
+        f.startswith("rig_failed: ValueError: ViewPipeline: rig 'no-lidar' has no lidar") for f in res.flags
+    )
+    # its frames do not belong to the pipeline's rig: left out, not drawn with the wrong calibration
+    assert res.augmented is None and res.depths == {}
+    assert any(f.startswith("other_rig_frame: cam_a") for f in res.flags)
+    named = ViewPipeline(drift.rig, PipelineConfig(augmented_camera="cam_a", threads=1), warm_up=False)
+    with pytest.raises(KeyError, match="no camera 'cam_a'"):
+        named.set_rig(Rig("other", {"cam_b": drift.rig.cameras["cam_b"]}, dict(drift.rig.lidars)))
+    assert named.rig is drift.rig and named.camera_a == "cam_a" and named.rig_changes == 0
+
+
+def test_one_camera_without_an_occluder_gives_every_view(drift):
+    """A rig of one camera and a lidar, no occluder: the augmented view is the camera's frame as it is, the depth
+    is completed and both novel views are splatted from that one camera."""
+    from teleview.rig import Rig
+
+    rig = Rig("one", {"cam_a": drift.rig.cameras["cam_a"]}, dict(drift.rig.lidars))
+    pipe = ViewPipeline(rig, PipelineConfig(threads=1), warm_up=False)
+    frames = {"cam_a": drift.camera_frame("cam_a", 0)}
+    res = pipe.process(frames, drift.lidar_scan(0))
+    assert res.flags == []
+    np.testing.assert_array_equal(res.augmented, frames["cam_a"].image)
+    assert set(res.depths) == {"cam_a"} and (res.depths["cam_a"] > 0).mean() > 0.99
+    assert set(res.novel) == {"behind", "between"}
+    # 'between' stands where camera A stands: it sees (nearly) all of A's picture
+    assert res.counts["novel_between_holes"] < 0.05 * (W // 2) * (H // 2)
+    assert res.counts["novel_behind_holes"] < (W // 2) * (H // 2)

@@ -13,6 +13,13 @@ the scan, seeding depth where the lidar cannot see the ground), ``complete`` (de
 camera is the depth of what lies behind the occluder (the occluder's own points left out); the occluder pixels
 of the other cameras are not splatted into novel views, so the novel views are diminished as well.
 
+A source whose calibration changes from frame to frame (KITTI object frames) hands each frame its rig
+(``Frame.rig``): when camera A's frame carries a rig other than the pipeline's, :meth:`ViewPipeline.process` re-targets
+to it first (:meth:`ViewPipeline.set_rig`: sizes, projections and novel cameras follow the new rig, the lidar history
+starts again) and says so in ``counts["rig_changed"]``; a frame of another camera still carrying the old rig is left
+out (flag ``other_rig_frame``). A rig of one camera runs every stage: its augmented view is its frame (as it is
+when the rig has no occluder), its depth is completed and its novel views are splatted from that one camera.
+
 Bad input never raises in :meth:`ViewPipeline.process`: a missing frame, an empty or non-finite scan, a camera
 the lidar does not see or a stage that fails is reported in ``flags`` and ``counts`` and the rest goes on.
 """
@@ -192,21 +199,34 @@ class ViewPipeline:
     """All view-generation stages for one rig. Not thread-safe: one caller feeds it frames in time order."""
 
     def __init__(self, rig: Rig, config: PipelineConfig = PipelineConfig(), warm_up: bool = True) -> None:
+        self.config = config
+        self.backend = _resolve_backend(config.backend)
+        self.enabled: dict[str, bool] = {s: True for s in STAGES}
+        self.rig_changes = 0
+        self._bind(rig)
+        self._pool = None
+        self.frames_processed = 0
+        self.errors: dict[str, int] = {}
+        if warm_up:
+            self.warm_up()
+
+    def _bind(self, rig: Rig) -> None:
+        """Everything that depends on the rig; the lidar history and every per-scan cache start empty."""
+        config = self.config
         if not rig.cameras:
             raise ValueError(f"ViewPipeline: rig {rig.name!r} has no camera")
         if not rig.lidars:
             raise ValueError(f"ViewPipeline: rig {rig.name!r} has no lidar")
-        self.rig, self.config = rig, config
-        self.backend = _resolve_backend(config.backend)
         names = list(rig.cameras)
-        self.camera_a = config.augmented_camera or names[0]
-        self.camera_b = config.helper_camera or (names[1] if len(names) > 1 else None)
-        for n in (self.camera_a, self.camera_b):
+        camera_a = config.augmented_camera or names[0]
+        camera_b = config.helper_camera or (names[1] if len(names) > 1 else None)
+        for n in (camera_a, camera_b):
             if n is not None:
                 rig.camera(n)  # raises KeyError naming the rig's cameras
-        self.lidar = rig.lidar(config.lidar or next(iter(rig.lidars)))
+        lidar = rig.lidar(config.lidar or next(iter(rig.lidars)))
+        # nothing above changed the pipeline: a rig it cannot use leaves it as it was
+        self.rig, self.camera_a, self.camera_b, self.lidar = rig, camera_a, camera_b, lidar
         self.filter = TemporalFilter.for_lidar(self.lidar, config.filter)
-        self.enabled: dict[str, bool] = {s: True for s in STAGES}
         self.novel_cameras: dict[str, CameraModel] = default_novel_cameras(
             rig, self.camera_a, config.novel_scale
         )
@@ -243,11 +263,32 @@ class ViewPipeline:
         self._splats: dict[str, dict] = {}
         #: camera -> its frame at depth resolution, made this frame by the scan work's completion
         self._fresh_smalls: dict[str, np.ndarray] = {}
-        self._pool = None
-        self.frames_processed = 0
-        self.errors: dict[str, int] = {}
-        if warm_up:
-            self.warm_up()
+
+    def set_rig(self, rig: Rig) -> None:
+        """Re-target the pipeline to ``rig``: a source whose calibration or image size changes from frame to frame
+        (``Frame.rig``; :meth:`process` does this itself when camera A's frame carries another rig).
+
+        Every rig-dependent part is rebuilt, the lidar history and the per-scan caches are forgotten (the new
+        calibration is a new start), and the novel views go back to their default poses for the new rig (their
+        intrinsics and size follow camera A's). Config and toggles are kept. Raises (KeyError, ValueError) for a
+        rig without the configured cameras or a lidar, leaving the pipeline as it was.
+        """
+        if rig is self.rig:
+            return
+        self._bind(rig)
+        self.rig_changes += 1
+
+    def rig_of(self, frames: Mapping[str, Frame | None] | None) -> Rig:
+        """The rig ``frames`` were captured with: camera A's frame's ``Frame.rig`` (else the first frame's that
+        carries one), or the pipeline's rig when none does."""
+        if not frames:
+            return self.rig
+        first = frames.get(self.camera_a)
+        ordered = [first, *(f for n, f in frames.items() if n != self.camera_a)]
+        for fr in ordered:
+            if isinstance(fr, Frame) and fr.rig is not None:
+                return fr.rig
+        return self.rig
 
     # -- control ----------------------------------------------------------------------------------------------
     def set_novel_pose(
@@ -598,6 +639,15 @@ class ViewPipeline:
         flags: list[str] = []
         stage_ms = {s: 0.0 for s in STAGES}
         counts: dict[str, int] = {}
+        # a frame captured with another rig (Frame.rig: per-frame calibration) re-targets the pipeline first
+        new_rig = self.rig_of(frames)
+        if new_rig is not self.rig:
+            try:
+                self.set_rig(new_rig)
+                counts["rig_changed"] = 1
+            except Exception as exc:  # a rig it cannot use: go on with the old one, say so
+                self.errors["rig"] = self.errors.get("rig", 0) + 1
+                flags.append(f"rig_failed: {type(exc).__name__}: {exc}")
         rig, cfg, en = self.rig, self.config, self.enabled
 
         # frames: keep those of the rig's cameras with the right shape
@@ -607,6 +657,11 @@ class ViewPipeline:
             fr = frames.get(name) if frames is not None else None
             if fr is None:
                 flags.append(f"missing_frame: {name}")
+                continue
+            if isinstance(fr, Frame) and fr.rig is not None and fr.rig is not rig:
+                flags.append(
+                    f"other_rig_frame: {name} was captured with rig {fr.rig.name!r}, not {rig.name!r}"
+                )
                 continue
             img = fr.image if isinstance(fr, Frame) else np.asarray(fr)
             if img.shape != (spec.model.height, spec.model.width, 3) or img.dtype != np.uint8:
