@@ -18,7 +18,8 @@ __all__ = ["LidarOverlayProducer", "make_producer"]
 
 
 class LidarOverlayProducer:
-    """The lidar view: the primary camera's image with the latest scan's points drawn in by depth."""
+    """The lidar view: the primary camera's image with the latest scan's points drawn in by depth (for a rig
+    without a lidar it has no streams, so the console shows the cameras only)."""
 
     def __init__(self, rig: Rig, camera: str | None = None, lidar: str | None = None):
         self.rig = rig
@@ -44,17 +45,20 @@ class LidarOverlayProducer:
             return {}, {}
         t0 = time.perf_counter()
         image = frame.image
+        rig = frame.rig or self.rig  # a frame with its own calibration (KITTI object frames) is drawn with it
         if scan is not None and self.augmentations["lidar_points"]:
             uv, depth = project_scan(
-                self.rig.camera(self.camera), self.rig.lidars[self.lidar].rig_from_lidar, scan.points
+                rig.camera(self.camera), rig.lidars[self.lidar].rig_from_lidar, scan.points
             )
             image = draw_points(image, uv, depth, radius_px=2)
         return {"lidar_view": image}, {"lidar_overlay_ms": (time.perf_counter() - t0) * 1e3}
 
 
 def make_producer(rig: Rig):
-    """The richest producer this rig supports: the full view pipeline when it has cameras, a lidar and an occluder."""
-    if rig.lidars and len(rig.cameras) >= 2:
+    """The richest producer this rig supports: the full view pipeline (augmented view, novel views, depth) when it
+    has a camera and a lidar, one camera being enough (without an occluder the augmented view is the camera as it
+    is); without a lidar, no derived views."""
+    if rig.lidars and rig.cameras:
         from teleview.console.view_producer import ViewPipelineProducer
 
         return ViewPipelineProducer(rig)
