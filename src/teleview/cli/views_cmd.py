@@ -1,4 +1,5 @@
-"""`teleview render` (the view pipeline over any source, to files) and `teleview eval views` (issue 3's table)."""
+"""`teleview render` (the view pipeline over any source, to files) and `teleview eval views` (the view stages measured
+against ground truth and baselines)."""
 
 from __future__ import annotations
 
@@ -29,62 +30,73 @@ def render(
 ) -> None:
     """Run the view pipeline (temporal filter, projection, pierce-through removal, depth completion, occluder
     removal, novel views) on SOURCE and write, per frame, the augmented view, the novel views and camera A's depth
-    (PNG, depth also as 16-bit millimetres) plus timing.json with per-stage milliseconds."""
+    (PNG, depth also as 16-bit millimetres) plus timing.json with per-stage milliseconds. A source whose frames
+    carry their own calibration (KITTI object frames) is rendered with each frame's own rig and size."""
     import statistics
 
     import cv2
     import numpy as np
     from rich.progress import Progress
 
+    from teleview.cli.sources_cmd import _fail, _open
     from teleview.console.view_producer import colourise_depth
     from teleview.sensors import Frame, Scan
-    from teleview.sources import open_source
     from teleview.views import PipelineConfig, ViewPipeline, tune_allocator
 
     tune_allocator()
-    src = open_source(source, realtime=False)
+    src = _open(source, None, realtime=False)
     if not src.rig.lidars or len(src.rig.cameras) < 1:
         raise typer.BadParameter(f"{source}: the view pipeline needs a rig with a lidar and a camera")
     pipe = ViewPipeline(src.rig, PipelineConfig(completion=completion))
     out.mkdir(parents=True, exist_ok=True)
     latest: dict[str, Frame] = {}
     scan: Scan | None = None
+    pending: Frame | None = None  # camera A's newest frame, rendered once every sample of its instant is in
+    delivered: dict[str, int] = {}
     stage_ms: dict[str, list[float]] = {}
     flags: dict[str, int] = {}
     done = 0
+
+    def emit() -> None:
+        nonlocal scan, done
+        r = pipe.process(latest, scan)
+        scan = None
+        for k, v in r.stage_ms.items():
+            stage_ms.setdefault(k, []).append(v)
+        for f in r.flags:
+            key = f.split(":")[0]
+            flags[key] = flags.get(key, 0) + 1
+        stem = f"{done:05d}"
+        if r.augmented is not None:
+            cv2.imwrite(str(out / f"augmented_{stem}.png"), cv2.cvtColor(r.augmented, cv2.COLOR_RGB2BGR))
+        for name, img in r.novel.items():
+            cv2.imwrite(str(out / f"novel_{name}_{stem}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        depth = r.depths.get(pipe.camera_a)
+        if depth is not None:
+            cv2.imwrite(
+                str(out / f"depth_{stem}.png"), cv2.cvtColor(colourise_depth(depth), cv2.COLOR_RGB2BGR)
+            )
+            cv2.imwrite(str(out / f"depth_mm_{stem}.png"), np.clip(depth * 1000, 0, 65535).astype(np.uint16))
+        done += 1
+        progress.advance(task)
+
     with Progress() as progress, src:
         task = progress.add_task("rendering", total=frames)
         for sample in src:
+            if pending is not None and sample.capture_ns > pending.capture_ns:
+                emit()  # the other cameras' frames (and a scan) of camera A's instant have all arrived
+                pending = None
+                if done >= frames:
+                    break
             if isinstance(sample, Scan):
                 scan = sample
                 continue
             latest[sample.camera] = sample
-            if sample.camera != pipe.camera_a or len(latest) < len(src.rig.cameras):
-                continue
-            r = pipe.process(latest, scan)
-            scan = None
-            for k, v in r.stage_ms.items():
-                stage_ms.setdefault(k, []).append(v)
-            for f in r.flags:
-                key = f.split(":")[0]
-                flags[key] = flags.get(key, 0) + 1
-            stem = f"{done:05d}"
-            if r.augmented is not None:
-                cv2.imwrite(str(out / f"augmented_{stem}.png"), cv2.cvtColor(r.augmented, cv2.COLOR_RGB2BGR))
-            for name, img in r.novel.items():
-                cv2.imwrite(str(out / f"novel_{name}_{stem}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            depth = r.depths.get(pipe.camera_a)
-            if depth is not None:
-                cv2.imwrite(
-                    str(out / f"depth_{stem}.png"), cv2.cvtColor(colourise_depth(depth), cv2.COLOR_RGB2BGR)
-                )
-                cv2.imwrite(
-                    str(out / f"depth_mm_{stem}.png"), np.clip(depth * 1000, 0, 65535).astype(np.uint16)
-                )
-            done += 1
-            progress.advance(task)
-            if done >= frames:
-                break
+            delivered[sample.camera] = delivered.get(sample.camera, 0) + 1
+            if sample.camera == pipe.camera_a:
+                pending = sample
+        if pending is not None and done < frames:  # the source's last instant
+            emit()
     summary = {
         "source": source,
         "frames": done,
@@ -93,7 +105,13 @@ def render(
         "flags": flags,
     }
     (out / "timing.json").write_text(json.dumps(summary, indent=2))
-    total = summary["stage_ms_median"].get("total", float("nan"))
+    if done == 0:
+        got = ", ".join(f"{n} {c}" for n, c in delivered.items()) or "none"
+        _fail(
+            f"{source}: rendered 0 frames: the source ended without a frame of camera {pipe.camera_a}, the camera "
+            f"the views are made for (frames it delivered: {got}); check it with 'teleview info {source}'"
+        )
+    total = summary["stage_ms_median"]["total"]
     typer.echo(f"rendered {done} frames to {out} (median {total:.1f} ms per frame; flags {flags or 'none'})")
 
 
@@ -103,15 +121,23 @@ def eval_views(
     data: Path = typer.Option(None, help="The real data folder (default $TELEVIEW_DATA or ../shared/data)."),
     quick: bool = typer.Option(False, help="A smaller sim and fewer frames: a smoke run in about a minute."),
 ) -> None:
-    """Issue 3's measurements: depth completion (guided vs IP-Basic on Middlebury and KITTI), the temporal filter
-    on the sim, occluder removal and novel views against the sim's exact renders, the motorcycle warp, and the
-    pipeline's speed beside the thesis's 50 ms / 37 ms. Prints the table and writes JSON."""
+    """The view stages measured: depth completion (guided vs IP-Basic on Middlebury and KITTI), the temporal
+    filter on the sim, occluder removal and novel views against the sim's exact renders, the motorcycle warp, and
+    the pipeline's speed beside the thesis's 50 ms / 37 ms. Prints the table and writes JSON. Without --data and
+    without the data folder the KITTI measurement is left out; a --data folder without KITTI object frames is an
+    error."""
     import os
 
     from rich.console import Console
 
+    from teleview.cli.sources_cmd import _fail
     from teleview.views.evaluate import format_table, run_all
 
+    if data is not None and not (data / "kitti" / "object" / "calib").is_dir():
+        _fail(
+            f"--data {data}: no KITTI object frames (expected {data / 'kitti' / 'object'} with calib/, image_2/, "
+            "velodyne/); give the shared data folder, or leave --data out to skip the KITTI measurement"
+        )
     root = data or Path(os.environ.get("TELEVIEW_DATA", "../shared/data"))
     with Console().status("measuring (minutes at full size; --quick for a smoke run)"):
         result = run_all(root if root.exists() else None, quick=quick)
