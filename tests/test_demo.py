@@ -79,16 +79,26 @@ def test_render_refuses_a_source_without_lidar():
     assert "needs a rig with a lidar" in (proc.stderr + proc.stdout)
 
 
+def _nal_types(annexb: bytes) -> list[int]:
+    """NAL unit types of an Annex-B access unit (ITU-T H.264 7.3.1: the low 5 bits after each start code)."""
+    out, i = [], annexb.find(b"\x00\x00\x01")
+    while i >= 0:
+        out.append(annexb[i + 3] & 0x1F)
+        i = annexb.find(b"\x00\x00\x01", i + 3)
+    return out
+
+
 def test_demo_path_through_the_transport_delivers_frames_scans_and_the_rig():
-    """The live demo's site -> operator path: camera node and display node on loopback (RTP, Zenoh)."""
+    """The live demo's site -> operator path: the site in its own process (camera node), the display node here, on
+    loopback (RTP, Zenoh); the cameras' H.264 is also handed over as it arrived, for the page."""
     import time
 
     from teleview.cli.demo_transport import TransportedSource
     from teleview.sensors import Frame, Scan
-    from teleview.sim import SimConfig, SimSource
 
-    inner = SimSource(SimConfig(seed=1).with_camera_size(320, 180).with_lidar(columns=256), realtime=True)
-    src = TransportedSource(inner)
+    src = TransportedSource("sim:seed=1,width=320,height=180,columns=256,realtime=true", ["cam_a", "cam_b"])
+    chunks = []
+    src.on_encoded = lambda cam, chunk: chunks.append((cam, chunk))
     try:
         assert set(src.rig.cameras) == {"cam_a", "cam_b"} and "boom" in src.rig.occluders
         got: dict[str, list] = {"cam_a": [], "cam_b": [], "lidar": []}
@@ -107,5 +117,17 @@ def test_demo_path_through_the_transport_delivers_frames_scans_and_the_rig():
         assert isinstance(got["lidar"][0][0], Scan) and len(got["lidar"][0][0]) > 1000
         st = src.stats()["cam_a"]
         assert st["frames"] >= 5 and st["latency_ms_median"] > 0
+        # passthrough: access units with the same capture times as the decoded frames; a key frame carries SPS (7),
+        # PPS (8) and an IDR slice (5), so a browser can join there
+        assert src.request_key_frame("cam_a") in (True, False)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 3 and not any(c.key for cam, c in chunks if cam == "cam_a"):
+            time.sleep(0.1)
+        mine = [c for cam, c in chunks if cam == "cam_a"]
+        assert {c.capture_ns for c in mine} & set(caps)
+        key = next(c for c in mine if c.key)
+        assert {7, 8, 5} <= set(_nal_types(key.data)) and (key.width, key.height) == (320, 180)
+        assert 5 not in _nal_types(next(c for c in mine if not c.key).data)
     finally:
         src.close()
+    assert src.site.poll() is not None  # the site process ends with the source

@@ -21,7 +21,10 @@ def console(
         None, help="Access token for non-loopback binds (default: generated and printed)."
     ),
     view_rate_hz: float = typer.Option(
-        10.0, "--view-rate", help="How often the derived views are computed, Hz."
+        0.0,
+        "--view-rate",
+        help="At most this many derived views per second (0: one for each new frame of the first camera, "
+        "as fast as they can be made).",
     ),
     duration_s: float = typer.Option(
         0.0, "--duration", help="Stop after this many seconds (0 = until Ctrl-C)."

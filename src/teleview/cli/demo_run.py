@@ -85,7 +85,8 @@ def run_headless(out: Path, frames: int, seed: int = 0, width: int = 1280, heigh
 
 
 class _RerunTee(Source):
-    """Passes a source through, logging every sample to a spawned Rerun viewer on the way."""
+    """Passes a source through, logging every sample to a spawned Rerun viewer on the way. What else the inner
+    source offers (the transport's encoded passthrough) is the inner source's."""
 
     def __init__(self, inner: Source):
         from teleview.sources.rerun_log import RerunLogger, open_recording
@@ -93,6 +94,15 @@ class _RerunTee(Source):
         self.inner, self.rig = inner, inner.rig
         rec, _ = open_recording(spawn=True)  # raises RerunViewerError with what to do instead
         self.logger = RerunLogger(rec, inner.rig)
+
+    def __getattr__(self, name: str):
+        return getattr(self.__dict__["inner"], name)
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "on_encoded":
+            setattr(self.inner, name, value)
+        else:
+            super().__setattr__(name, value)
 
     @property
     def finished(self) -> bool:
@@ -120,13 +130,14 @@ def run_live(
     host: str = "127.0.0.1",
     port: int = 8080,
     token: str | None = None,
-    view_rate_hz: float = 10.0,
+    view_rate_hz: float = 0.0,
     transport: bool = True,
 ) -> dict:
     """Run the sim in real time behind the operator console (printed URL, nothing opened), with a live rate table
-    in the terminal, until Ctrl-C (or ``duration_s``). With ``transport`` the cameras go through a camera node and
-    a display node on loopback (H.264 over RTP, scans and rig over Zenoh), as between a site and an operator.
-    Returns the console's final stats."""
+    in the terminal, until Ctrl-C (or ``duration_s``). With ``transport`` the simulated site runs in its own
+    process as a camera node and this process receives it as a display node on loopback (H.264 over RTP, scans
+    and rig over Zenoh), as between a site and an operator. ``view_rate_hz`` 0: the derived views follow the
+    cameras. Returns the console's final stats."""
     from rich.console import Console
     from rich.live import Live
     from rich.table import Table
@@ -134,15 +145,19 @@ def run_live(
     from teleview.console.run import serve
     from teleview.sim import SimSource
 
-    drift = _drift(seed, width, height)
-    source = SimSource(duration_s=duration_s or None, realtime=True, drift=drift)
-    if rerun_spawn:
-        source = _RerunTee(source)
+    console = Console()
     if transport:
         from teleview.cli.demo_transport import TransportedSource
+        from teleview.sim import SimConfig
 
-        source = TransportedSource(source)
-    console = Console()
+        cameras = [c.name for c in SimConfig(seed=seed).cameras]
+        spec = f"sim:seed={seed},width={width},height={height},realtime=true"
+        with console.status("starting the simulated site (its own process) and the operator's display node"):
+            source = TransportedSource(spec, cameras)
+    else:
+        source = SimSource(duration_s=duration_s or None, realtime=True, drift=_drift(seed, width, height))
+    if rerun_spawn:
+        source = _RerunTee(source)
 
     def table(snap: dict) -> Table:
         t = Table(title="teleview demo: simulated mine drift (Ctrl-C to stop)")

@@ -1,8 +1,12 @@
 """The console's pipeline: source -> latest frames -> views -> H.264 encoders -> subscribers.
 
-Two threads: one pulls the source (a live source paces itself), one processes the newest frames, so a slow view
-stage drops frames (counted per stream) instead of delaying capture. Capture times are mapped from the rig clock
-onto the wall clock once, at the first sample, so latency = presentation wall time - mapped capture time.
+Three threads: one pulls the source (a live source paces itself), one encodes the cameras' newest frames, one
+computes the views on the newest frames and scan, so a slow view stage drops frames (counted per stream) instead of
+delaying capture. The views follow the inputs: they are computed for each new frame of the primary camera that
+arrives while the last ones are done (or at most at ``view_rate_hz`` when that is set). A source that delivers its
+cameras already encoded (the transport's display node) has them forwarded as they arrived, never decoded and
+encoded again for the page. Capture times are mapped from the rig clock onto the wall clock once, at the first
+sample, so latency = presentation wall time - mapped capture time.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ import statistics
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -72,7 +76,7 @@ class ConsoleEngine:
         source: Source,
         producer,
         on_chunk: Callable[[str, EncodedChunk], None],
-        view_rate_hz: float = 10.0,
+        view_rate_hz: float = 0.0,
         encode: bool = True,
         bitrate_kbit_s: int = 4000,
         lossless: bool = False,
@@ -107,6 +111,12 @@ class ConsoleEngine:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._last_view = 0.0
+        #: cameras whose H.264 the source hands over as it arrived: forwarded, not encoded again
+        self.passthrough: set[str] = set()
+        if encode and getattr(source, "passthrough", False) and hasattr(source, "on_encoded"):
+            self.passthrough = set(getattr(source, "inputs", {})) & set(self.rig.cameras)
+            source.on_encoded = self._on_encoded
+        self.primary = next(iter(self.rig.cameras), None)
         self._view_due = False
         self._view_busy = False
         self._views_done = 0
@@ -141,6 +151,9 @@ class ConsoleEngine:
         for name, enc in self._encoders.items():
             if stream is None or name == stream:
                 enc.request_key_frame()
+        for name in self.passthrough:
+            if stream is None or name == stream:
+                self.source.request_key_frame(name)
 
     def _clock_offset(self, first_capture_ns: int) -> int:
         """Wall-clock ns minus the source's capture ns. A source that paces itself says so (``wall_from_rig_ns``);
@@ -183,7 +196,7 @@ class ConsoleEngine:
                         if st is None:
                             self.bad_samples += 1
                             continue
-                        if sample.camera in self._fresh:
+                        if sample.camera in self._fresh and sample.camera not in self.passthrough:
                             st.dropped += 1  # the processor did not get to the previous frame
                         self._latest[sample.camera] = sample
                         self._fresh.add(sample.camera)
@@ -207,10 +220,11 @@ class ConsoleEngine:
                 fresh = sorted(self._fresh)
                 self._fresh.clear()
                 frames = {n: self._latest[n] for n in fresh}
-                self._view_due = bool(self.producer.streams)
+                if self.primary in frames or self.primary not in self._latest:
+                    self._view_due = bool(self.producer.streams)
                 self._cond.notify_all()
             for name, frame in frames.items():
-                self._publish(name, frame.image, frame.capture_ns)
+                self._publish(name, frame.image, frame.capture_ns, encode=name not in self.passthrough)
 
     def _view_loop(self) -> None:
         """Run the view producer on the newest frames and scan, at most at the view rate; a slow producer skips
@@ -234,8 +248,14 @@ class ConsoleEngine:
                 images, stage_ms = self.producer.process(frames, scan)
                 for key, ms in stage_ms.items():
                     self.stage_ms[key].append(ms)
-                for name, image in images.items():
-                    self._publish(name, image, capture_ns)
+                # every view's encoder gets its frame first, so they encode side by side
+                pushed = [
+                    name
+                    for name, image in images.items()
+                    if self._publish(name, image, capture_ns, wait=False)
+                ]
+                for name in pushed:
+                    self._collect(name)
             except Exception:  # a bad frame or scan must not end the live loop
                 log.exception("view producer failed on frame at %d ns", capture_ns)
                 for name in self.producer.streams:
@@ -246,26 +266,28 @@ class ConsoleEngine:
                     self._views_done += 1
                     self._cond.notify_all()
 
-    def _publish(self, name: str, image: np.ndarray, capture_ns: int) -> None:
+    def _publish(
+        self, name: str, image: np.ndarray, capture_ns: int, encode: bool = True, wait: bool = True
+    ) -> bool:
+        """Show ``image`` as stream ``name``: count it, hand it to ``on_image``, and encode it (``wait``: and send
+        its access units now; otherwise :meth:`_collect` does). True when a frame was handed to the encoder."""
         st = self.stats[name]
         img = image[: st.height, : st.width]
         if img.shape[:2] != (st.height, st.width):
             st.bad += 1
-            return
+            return False
         self.last_images[name] = img
         if self.on_image is not None:
             self.on_image(name, img, capture_ns)
+        if not encode:
+            return False
         st.frames += 1
         st.times.append(time.monotonic())
         if not self.encode:
-            return
+            return False
         enc = self._encoders.get(name)
         if enc is None:
-            fps = (
-                self.rig.cameras[name].rate_hz
-                if name in self.rig.cameras
-                else 1.0 / max(self.view_period_s, 1e-3)
-            )
+            fps = self.rig.cameras[name].rate_hz if name in self.rig.cameras else self._view_fps()
             enc = self._encoders[name] = H264Encoder(
                 st.width,
                 st.height,
@@ -274,10 +296,36 @@ class ConsoleEngine:
                 key_interval=max(1, round(fps)),
             )
         t0 = time.perf_counter()
-        chunks = enc.encode(img, self.capture_wall_ns(capture_ns))
+        enc.push(img, self.capture_wall_ns(capture_ns))
         st.encode_ms.append((time.perf_counter() - t0) * 1e3)
+        if wait:
+            self._collect(name)
+        return True
+
+    def _collect(self, name: str) -> None:
+        """Send the access units stream ``name``'s encoder has made."""
+        t0 = time.perf_counter()
+        chunks = self._encoders[name].pull()
+        if self.stats[name].encode_ms:
+            self.stats[name].encode_ms[-1] += (time.perf_counter() - t0) * 1e3
         for chunk in chunks:
             self.on_chunk(name, chunk)
+
+    def _view_fps(self) -> float:
+        """The views' nominal rate (the encoders' rate control): ``view_rate_hz``, else the primary camera's."""
+        if self.view_period_s > 0:
+            return 1.0 / self.view_period_s
+        spec = self.rig.cameras.get(self.primary) if self.primary else None
+        return spec.rate_hz if spec is not None and spec.rate_hz > 0 else 25.0
+
+    def _on_encoded(self, name: str, chunk: EncodedChunk) -> None:
+        """A camera's access unit as the source received it: forwarded to the page as is."""
+        if name not in self.passthrough or self.offset_ns is None:
+            return
+        st = self.stats[name]
+        st.frames += 1
+        st.times.append(time.monotonic())
+        self.on_chunk(name, replace(chunk, capture_ns=self.capture_wall_ns(chunk.capture_ns)))
 
     def snapshot(self) -> dict:
         """Everything the page's stats panel shows."""

@@ -12,7 +12,9 @@ Server to page, binary: one encoded video access unit, a 24-byte little-endian h
 Server to page, text JSON: ``hello`` (streams, augmentations, novel views), ``stats`` (per-stage timing, rates,
 drops, latency), ``pong`` (clock sync), ``error`` (a rejected control message, with the reason).
 
-Page to server, text JSON control messages, each validated by :func:`parse_control`.
+Page to server, text JSON control messages, each validated by :func:`parse_control`, and flow-control acks,
+``{"type": "ack", "bytes": N}`` with N the binary message bytes the page has received so far (:func:`parse_ack`):
+the server sends a page that falls behind only what it can take (each stream skips to its next key frame).
 """
 
 from __future__ import annotations
@@ -22,7 +24,15 @@ import math
 import struct
 from dataclasses import dataclass
 
-__all__ = ["HEADER", "pack_chunk", "unpack_header", "ControlError", "parse_control", "NOVEL_POSE_LIMITS"]
+__all__ = [
+    "HEADER",
+    "pack_chunk",
+    "unpack_header",
+    "ControlError",
+    "parse_control",
+    "parse_ack",
+    "NOVEL_POSE_LIMITS",
+]
 
 HEADER = struct.Struct("<BBHIqq")
 FLAG_KEY = 1
@@ -72,6 +82,21 @@ def _number(body: dict, key: str, lo: float, hi: float) -> float:
     if not lo <= val <= hi:
         raise ControlError(f"field {key!r} must lie in [{lo}, {hi}], got {val}")
     return float(val)
+
+
+def parse_ack(text: str) -> int | None:
+    """The byte count of a flow-control ack ``{"type": "ack", "bytes": N}`` (N a non-negative integer below 2**53);
+    None for anything else (which is then validated as a control message)."""
+    try:
+        msg = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, ValueError):
+        return None
+    if not isinstance(msg, dict) or msg.keys() != {"type", "bytes"} or msg["type"] != "ack":
+        return None
+    n = msg["bytes"]
+    if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n < 2**53:
+        return None
+    return n
 
 
 def parse_control(text: str | bytes, augmentations: set[str], novel_views: set[str]) -> Control:

@@ -58,12 +58,13 @@ def serve(
     host: str = "127.0.0.1",
     port: int = 8080,
     token: str | None = None,
-    view_rate_hz: float = 10.0,
+    view_rate_hz: float = 0.0,
     duration_s: float = 0.0,
     on_url=print,
     on_tick=None,
 ) -> dict:
     """Serve ``source`` at http://host:port until Ctrl-C (or ``duration_s``); returns the final stats.
+    ``view_rate_hz`` 0: the derived views follow the primary camera's frames (as fast as they can be made).
 
     ``on_url(url)`` is called once the server listens; ``on_tick(snapshot)`` four times a second."""
     if not is_loopback(host) and not token:

@@ -7,6 +7,7 @@ Binds 127.0.0.1 by default. Any other address requires a token on every HTTP and
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
 import time
@@ -18,7 +19,7 @@ from aiohttp import WSMsgType, web
 from teleview.transport.h264_encoder import EncodedChunk
 
 from .engine import ConsoleEngine
-from .protocol import ControlError, pack_chunk, parse_control
+from .protocol import ControlError, pack_chunk, parse_ack, parse_control
 from .security import COOKIE, is_loopback, token_matches
 
 log = logging.getLogger(__name__)
@@ -34,17 +35,61 @@ CONTENT_TYPES = {
     ".ico": "image/x-icon",
 }
 CLIENT_QUEUE = 12
+#: a page whose oldest unacknowledged chunk is older than this is behind: its streams skip to their next key frame
+BACKLOG_S = 0.15
+#: ... and a key frame waits while the backlog is older than this, or larger than BACKLOG_BYTES
+KEY_BACKLOG_S = 0.3
+BACKLOG_BYTES = 1 << 20
+#: a page that skipped frames within this many seconds is told it is degraded
+DEGRADED_HOLD_S = 2.0
+#: at most one key frame asked for per stream and page in this many seconds when a skipping page catches up
+KEY_REQUEST_INTERVAL_S = 0.5
 
 __all__ = ["ConsoleServer"]
 
 
 @dataclass(eq=False)
 class _Client:
+    """One page. Flow control: the page acknowledges the binary bytes it has taken (``ack``); what it has not
+    acknowledged is its backlog (socket buffers, the network, the browser's own queue). A page that never sends an
+    ack gets everything, bounded only by ``queue``."""
+
     ws: web.WebSocketResponse
     queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(maxsize=CLIENT_QUEUE))
     #: streams that lost a chunk: wait for their next key frame before sending more
     waiting_key: set[str] = field(default_factory=set)
     dropped: int = 0
+    #: chunks not sent because the page was behind (skipped to the next key frame)
+    skipped: int = 0
+    sent_bytes: int = 0
+    acked_bytes: int = 0
+    acks: int = 0
+    #: (bytes sent up to and including a chunk, monotonic time it was queued), oldest first, not yet acknowledged
+    inflight: collections.deque = field(default_factory=collections.deque)
+    last_skip: float = -1e9
+    key_asked: dict = field(default_factory=dict)
+
+    def backlog_s(self, now: float) -> float:
+        return now - self.inflight[0][1] if self.inflight else 0.0
+
+    def acknowledge(self, total_bytes: int) -> None:
+        self.acks += 1
+        self.acked_bytes = max(self.acked_bytes, min(total_bytes, self.sent_bytes))
+        while self.inflight and self.inflight[0][0] <= self.acked_bytes:
+            self.inflight.popleft()
+
+    def degraded(self, now: float) -> bool:
+        return now - self.last_skip < DEGRADED_HOLD_S
+
+    def flow(self, now: float) -> dict:
+        """What the page is told about its own stream: backlog, skips, degraded."""
+        return {
+            "degraded": self.degraded(now),
+            "skipped": self.skipped,
+            "dropped": self.dropped,
+            "backlog_ms": round(self.backlog_s(now) * 1e3, 1),
+            "backlog_bytes": self.sent_bytes - self.acked_bytes if self.acks else None,
+        }
 
 
 class ConsoleServer:
@@ -115,6 +160,8 @@ class ConsoleServer:
     def snapshot(self) -> dict:
         snap = self.engine.snapshot()
         snap["clients"] = len(self.clients)
+        now = time.monotonic()
+        snap["pages"] = [c.flow(now) for c in list(self.clients)]
         snap["control_errors"] = self.control_errors
         snap["server_ns"] = time.time_ns()
         return snap
@@ -141,7 +188,8 @@ class ConsoleServer:
             await ws.send_str(json.dumps(self._hello()))
             async for msg in ws:
                 if msg.type == WSMsgType.TEXT:
-                    await self._control(client, msg.data)
+                    if not self._ack(client, msg.data):
+                        await self._control(client, msg.data)
                 elif msg.type == WSMsgType.BINARY:
                     self.control_errors += 1
                     await ws.send_str(
@@ -151,6 +199,23 @@ class ConsoleServer:
             self.clients.discard(client)
             sender.cancel()
         return ws
+
+    def _ack(self, client: _Client, text: str) -> bool:
+        """Take a flow-control ack (``{"type": "ack", "bytes": N}``, N the binary bytes the page has received);
+        False for any other message. A page that is no longer behind gets key frames for the streams it skipped."""
+        if len(text) > 64 or '"ack"' not in text:
+            return False
+        ack = parse_ack(text)
+        if ack is None:
+            return False
+        client.acknowledge(ack)
+        now = time.monotonic()
+        if client.waiting_key and client.backlog_s(now) < BACKLOG_S:
+            for stream in list(client.waiting_key):
+                if now - client.key_asked.get(stream, -1e9) > KEY_REQUEST_INTERVAL_S:
+                    client.key_asked[stream] = now
+                    self.engine.request_key_frame(stream)
+        return True
 
     async def _control(self, client: _Client, text: str) -> None:
         p = self.engine.producer
@@ -195,25 +260,47 @@ class ConsoleServer:
         message = pack_chunk(
             self.stream_names.index(stream), chunk.key, seq, chunk.capture_ns, time.time_ns(), chunk.data
         )
+        now = time.monotonic()
         for client in list(self.clients):
+            backlog = client.backlog_s(now)
+            behind = client.acks > 0 and (
+                backlog > BACKLOG_S or client.sent_bytes - client.acked_bytes > BACKLOG_BYTES
+            )
             if stream in client.waiting_key:
                 if not chunk.key:
                     continue
+                if behind and (
+                    backlog > KEY_BACKLOG_S or client.sent_bytes - client.acked_bytes > BACKLOG_BYTES
+                ):
+                    client.skipped += 1  # even a key frame waits until the page has caught up
+                    client.last_skip = now
+                    continue
                 client.waiting_key.discard(stream)
+            elif behind and not chunk.key:  # the page is behind: this stream skips to its next key frame
+                client.skipped += 1
+                client.last_skip = now
+                client.waiting_key.add(stream)
+                continue
             try:
                 client.queue.put_nowait(message)
             except asyncio.QueueFull:  # a slow page: drop, and resume this stream at its next key frame
                 client.dropped += 1
+                client.last_skip = now
                 client.waiting_key.add(stream)
                 self.engine.request_key_frame(stream)
+                continue
+            client.sent_bytes += len(message)
+            if client.acks:
+                client.inflight.append((client.sent_bytes, now))
 
     async def _stats_loop(self) -> None:
         while True:
             await asyncio.sleep(0.5)
-            text = json.dumps({"type": "stats", **self.snapshot()})
+            snap = self.snapshot()
+            now = time.monotonic()
             for client in list(self.clients):
                 if not client.queue.full():
-                    client.queue.put_nowait(text)
+                    client.queue.put_nowait(json.dumps({"type": "stats", **snap, "client": client.flow(now)}))
 
     # -- lifecycle --------------------------------------------------------------------------------------------
     async def start(self) -> str:

@@ -16,6 +16,7 @@ import time
 from collections import defaultdict, deque
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from teleview.rig import Rig
@@ -25,6 +26,7 @@ from . import capture_time
 from .camera_node import _probe
 from .gst import init
 from .guard import RtpGuard
+from .h264_encoder import EncodedChunk
 from .keyframes import KeyframeRequester
 from .pipelines import Codec, Link, decoder_desc, receiver_src_desc
 from .runner import Running
@@ -49,16 +51,105 @@ class FrameTiming:
         return (self.decoded_ns - self.capture_ns) / 1e6
 
 
-def receive_desc(link: Link, codec: Codec = Codec()) -> str:
-    """Network -> jitter buffer -> depayload -> leaky queue ``rxq`` -> decode -> RGB -> appsink ``sink``.
+#: the encoded branch's caps: what a browser's WebCodecs decoder takes without a description
+BYTE_STREAM_CAPS = "video/x-h264,stream-format=byte-stream,alignment=au"
+
+
+def receive_desc(link: Link, codec: Codec = Codec(), passthrough: bool = False) -> str:
+    """Network -> jitter buffer -> depayload -> leaky queue ``rxq`` -> decode -> I420 -> appsink ``sink``.
 
     The appsink holds at most 3 decoded frames; when the reader falls further behind the decoder waits and the
-    leaky queue in front of it drops encoded frames beyond 5 waiting (200 ms at 25 fps; ``receiver_dropped``): the delay
-    stays bounded and every loss is counted."""
-    return (
-        f"{receiver_src_desc(link)} ! {decoder_desc(codec)} ! videoconvert ! video/x-raw,format=RGB "
+    leaky queue in front of it drops encoded frames beyond 10 waiting (``receiver_dropped``): the delay stays bounded
+    and every loss is counted. The frames leave as I420 and become RGB in OpenCV (faster than videoconvert).
+
+    ``passthrough``: the depayloaded H.264 access units (Annex-B, SPS/PPS before every key frame) also go to the
+    appsink ``h264``, untouched, so that a consumer can forward the camera's own stream without decoding and
+    encoding it again."""
+    decoded = (
+        f"{decoder_desc(codec)} ! video/x-raw,format=I420 "
         "! appsink name=sink emit-signals=false sync=false max-buffers=3 drop=false"
     )
+    if not passthrough:
+        return f"{receiver_src_desc(link)} ! {decoded}"
+    return (
+        # the decoder gets whole access units in avc form (fed byte-stream behind the tee, avdec_h264 put out every
+        # key frame twice); the encoded branch has a parser of its own for the browser's byte-stream
+        f"{receiver_src_desc(link)} ! video/x-h264,stream-format=avc,alignment=au ! tee name=t "
+        "t. ! queue name=encq max-size-buffers=30 max-size-bytes=0 max-size-time=0 "
+        f"! h264parse name=encparse config-interval=-1 ! {BYTE_STREAM_CAPS} "
+        "! appsink name=h264 emit-signals=false sync=false max-buffers=30 drop=false "
+        "t. ! queue name=decq leaky=downstream max-size-buffers=10 max-size-bytes=0 max-size-time=0 "
+        f"! {decoded}"
+    )
+
+
+def _yuv_to_rgb_matrix(kr: float, kb: float) -> np.ndarray:
+    """3x3 from limited-range (Y - 16, U - 128, V - 128) to RGB for luma weights ``kr``, ``kb``."""
+    kg = 1.0 - kr - kb
+    y, c = 255.0 / 219.0, 255.0 / 224.0
+    return np.array(
+        [
+            [y, 0.0, c * 2 * (1 - kr)],
+            [y, -c * 2 * (1 - kb) * kb / kg, -c * 2 * (1 - kr) * kr / kg],
+            [y, c * 2 * (1 - kb), 0.0],
+        ]
+    )
+
+
+#: (Y, U, V) - (16, 128, 128) that BT.601 decodes to the RGB that BT.709 decodes from the original (OpenCV converts
+#: with BT.601 only); its Y row mixes in chroma, its chroma rows only chroma
+BT601_FROM_BT709 = np.linalg.inv(_yuv_to_rgb_matrix(0.299, 0.114)) @ _yuv_to_rgb_matrix(0.2126, 0.0722)
+
+
+def i420_to_rgb(data, width: int, height: int, strides=None, offsets=None, bt709: bool = False) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from an I420 buffer (limited range); ``strides``/``offsets`` of the three planes as
+    GStreamer lays them out (default: packed, GStreamer's layout when the width is a multiple of 8). OpenCV converts
+    with the BT.601 matrix; for ``bt709`` (GStreamer's default for HD sizes) the planes are first re-expressed so
+    that BT.601 gives BT.709's colours."""
+    w, h = int(width), int(height)
+    yuv = _packed_i420(data, w, h, strides, offsets)
+    if bt709:
+        yuv = _bt601_equivalent(yuv if yuv.flags.writeable else yuv.copy())
+    rgb = cv2.cvtColor(yuv, cv2.COLOR_YUV2RGB_I420)
+    return rgb if rgb.shape[:2] == (h, w) else np.ascontiguousarray(rgb[:h, :w])
+
+
+def _bt601_equivalent(yuv: np.ndarray) -> np.ndarray:
+    """In place: packed I420 planes of a BT.709 image rewritten so that BT.601 decodes them to the same RGB."""
+    eh, ew = yuv.shape[0] * 2 // 3, yuv.shape[1]
+    chroma = yuv[eh:].reshape(2, eh // 2, ew // 2).astype(np.float32) - 128.0
+    m = BT601_FROM_BT709
+    dy = m[0, 1] * chroma[0] + m[0, 2] * chroma[1]
+    y = yuv[:eh].astype(np.float32) + cv2.resize(dy, (ew, eh), interpolation=cv2.INTER_NEAREST)
+    yuv[:eh] = np.clip(np.rint(y), 0, 255)
+    for k in (0, 1):
+        plane = 128.0 + m[1 + k, 1] * chroma[0] + m[1 + k, 2] * chroma[1]
+        yuv[eh:].reshape(2, eh // 2, ew // 2)[k] = np.clip(np.rint(plane), 0, 255)
+    return yuv
+
+
+def _packed_i420(data, w: int, h: int, strides=None, offsets=None) -> np.ndarray:
+    """The I420 planes as OpenCV reads them: ((H' * 3 / 2), W') uint8, H' and W' the size rounded up to even; a view
+    of ``data`` (read-only) when it is laid out that way already, else a copy (padded rows, odd sizes)."""
+    cw, ch = (w + 1) // 2, (h + 1) // 2
+    buf = np.frombuffer(data, np.uint8)
+    packed = strides is None or (
+        tuple(strides[:3]) == (w, cw, cw) and tuple(offsets[:3]) == (0, w * h, w * h + cw * ch)
+    )
+    if packed and w % 2 == 0 and h % 2 == 0:
+        return buf[: w * h * 3 // 2].reshape(h * 3 // 2, w)
+    if strides is None:
+        strides, offsets = (w, cw, cw), (0, w * h, w * h + cw * ch)
+    ew, eh = 2 * cw, 2 * ch
+    yuv = np.empty((eh * 3 // 2, ew), np.uint8)
+    y = np.lib.stride_tricks.as_strided(buf[offsets[0] :], (h, w), (strides[0], 1))
+    yuv[:h, :w] = y
+    yuv[h:eh, :w] = y[-1:]  # odd sizes: the last row and column repeated
+    yuv[:eh, w:ew] = yuv[:eh, w - 1 : w]
+    chroma = yuv[eh:].reshape(2, ch, cw)
+    for k, plane in ((0, 1), (1, 2)):
+        chroma[k] = np.lib.stride_tricks.as_strided(buf[offsets[plane] :], (ch, cw), (strides[plane], 1))
+    return yuv
 
 
 class DisplaySource(Source):
@@ -68,6 +159,11 @@ class DisplaySource(Source):
     (``latest_only=True`` keeps just the newest: the choice for a live viewer). ``rig``: the rig the frames belong
     to (default: an empty rig named 'display'). ``stage_log(stage, camera, capture_ns, t_ns)`` gets per-frame
     stage times ('depayloaded', 'decoded', 'delivered') when given.
+
+    ``passthrough``: also hand each camera's H.264 access units, as they arrived, to ``on_encoded(camera, chunk)``
+    (an :class:`~teleview.transport.h264_encoder.EncodedChunk`; set the callback before frames arrive), so a consumer
+    can forward the stream without decoding and encoding it again; ``request_key_frame(camera)`` asks the sender
+    for a key frame (RTCP PLI).
     """
 
     def __init__(
@@ -81,6 +177,7 @@ class DisplaySource(Source):
         stage_log=None,
         keep_timings: int = 100_000,
         metadata=None,
+        passthrough: bool = False,
     ):
         init()
         self.rig = rig if rig is not None else Rig(name="display")
@@ -103,9 +200,13 @@ class DisplaySource(Source):
         self._srt: dict[str, SrtWatch] = {}
         self._guards: dict[str, RtpGuard] = {}
         self._keyframes: dict[str, KeyframeRequester] = {}
+        self.passthrough = passthrough
+        self.on_encoded = None
+        self.encoded_bad = defaultdict(int)
+        self._vinfo: dict[str, tuple] = {}
         for cam, link in self.inputs.items():
             self._pipes[cam] = Running(
-                receive_desc(link, codec), f"display-{cam}", lambda p, c=cam: self._setup(p, c)
+                receive_desc(link, codec, passthrough), f"display-{cam}", lambda p, c=cam: self._setup(p, c)
             )
 
     def _setup(self, pipeline, cam: str) -> None:
@@ -120,6 +221,15 @@ class DisplaySource(Source):
         )
         self._pullers.append(t)
         t.start()
+        if self.passthrough:
+            t = threading.Thread(
+                target=self._pull_encoded,
+                args=(pipeline.get_by_name("h264"), cam),
+                name=f"pull-h264-{cam}",
+                daemon=True,
+            )
+            self._pullers.append(t)
+            t.start()
         if self.inputs[cam].protocol == "srt":
             self._srt[cam] = SrtWatch(pipeline.get_by_name("rx"), f"display-{cam}")
         if self._stage_log is not None:
@@ -140,6 +250,39 @@ class DisplaySource(Source):
                 except Exception as exc:  # noqa: BLE001 - one bad frame never stops the stream
                     log.warning("display %s: frame dropped: %s", cam, exc)
 
+    def _pull_encoded(self, sink, cam: str) -> None:
+        Gst = init()
+        while not self._closing.is_set():
+            sample = sink.emit("try-pull-sample", 100_000_000)
+            if sample is None:
+                continue
+            buf = sample.get_buffer()
+            cap = capture_time.read(buf)
+            consumer = self.on_encoded
+            if cap is None or consumer is None:
+                self.encoded_bad[cam] += cap is None
+                continue
+            ok, info = buf.map(Gst.MapFlags.READ)
+            if not ok:
+                continue
+            try:
+                data = bytes(info.data)
+            finally:
+                buf.unmap(info)
+            s = sample.get_caps().get_structure(0)
+            ok_w, w = s.get_int("width")
+            ok_h, h = s.get_int("height")
+            key = not buf.has_flags(Gst.BufferFlags.DELTA_UNIT)
+            try:
+                consumer(cam, EncodedChunk(data, key, cap, w if ok_w else 0, h if ok_h else 0))
+            except Exception as exc:  # noqa: BLE001 - a failing consumer never stops the stream
+                log.warning("display %s: encoded chunk dropped: %s", cam, exc)
+
+    def request_key_frame(self, cam: str) -> bool:
+        """Ask ``cam``'s sender for a key frame now (RTCP PLI, rate-limited); False when none could be sent."""
+        req = self._keyframes.get(cam)
+        return req.request("consumer") if req is not None else False
+
     def _on_sample(self, sample, cam: str):
         Gst = init()
         now = time.time_ns()
@@ -148,15 +291,12 @@ class DisplaySource(Source):
         if cap is None:
             self.no_capture_time[cam] += 1
             return
-        s = sample.get_caps().get_structure(0)
-        w, h = s.get_value("width"), s.get_value("height")
+        vinfo = self._video_info(cam, sample.get_caps())
         ok, info = buf.map(Gst.MapFlags.READ)
         if not ok:
             return
         try:
-            stride = len(info.data) // h if h else 0
-            arr = np.frombuffer(info.data, np.uint8, count=stride * h).reshape(h, stride)[:, : w * 3]
-            img = arr.reshape(h, w, 3).copy()
+            img = i420_to_rgb(info.data, *vinfo)
         finally:
             buf.unmap(info)
         meta = self.metadata.frame_meta(cam, cap) if self.metadata is not None else None
@@ -183,6 +323,21 @@ class DisplaySource(Source):
                 except queue.Empty:
                     pass
         return
+
+    def _video_info(self, cam: str, caps):
+        """(width, height, plane strides, plane offsets, BT.709 matrix) of ``caps``, kept while ``cam``'s caps stay
+        the same."""
+        text = caps.to_string()
+        cached = self._vinfo.get(cam)
+        if cached is not None and cached[0] == text:
+            return cached[1]
+        from gi.repository import GstVideo
+
+        vi = GstVideo.VideoInfo.new_from_caps(caps)
+        bt709 = vi.colorimetry.matrix == GstVideo.VideoColorMatrix.BT709
+        vinfo = (vi.width, vi.height, list(vi.stride[:3]), list(vi.offset[:3]), bt709)
+        self._vinfo[cam] = (text, vinfo)
+        return vinfo
 
     # -- the Source interface -------------------------------------------------------------------------------
     def read(self, timeout_s: float | None = None) -> Frame | Scan | None:

@@ -11,6 +11,7 @@ import threading
 from collections import deque
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .gst import TransportError, init
@@ -40,10 +41,18 @@ class H264Encoder:
         if self.width % 2 or self.height % 2:
             raise TransportError(f"H.264 needs even image sizes, got {self.width}x{self.height}")
         num = max(1, round(fps * 1000))
+        # OpenCV's RGB -> I420 (BT.601) is several times faster than videoconvert's; GStreamer's I420 layout is the
+        # packed one OpenCV writes when the width is a multiple of 8
+        self.i420 = self.width % 8 == 0
+        raw = (
+            f"video/x-raw,format=I420,width={self.width},height={self.height},framerate={num}/1000,"
+            "colorimetry=bt601 "
+            if self.i420
+            else f"video/x-raw,format=RGB,width={self.width},height={self.height},framerate={num}/1000 "
+            "! videoconvert ! video/x-raw,format=I420 "
+        )
         desc = (
-            f"appsrc name=src is-live=true format=time do-timestamp=false block=false "
-            f"caps=video/x-raw,format=RGB,width={self.width},height={self.height},framerate={num}/1000 "
-            f"! videoconvert ! video/x-raw,format=I420 "
+            f"appsrc name=src is-live=true format=time do-timestamp=false block=false caps={raw}"
             f"! x264enc tune=zerolatency speed-preset=ultrafast bitrate={int(bitrate_kbit_s)} "
             f"key-int-max={int(key_interval)} bframes=0 threads=1 sliced-threads=false "
             f"! video/x-h264,profile=constrained-baseline "
@@ -65,6 +74,7 @@ class H264Encoder:
         self._count = 0
         self._frame_ns = int(1e9 / fps)
         self._force_key = False
+        self._pushed = self._pulled = 0
         if self._pipeline.set_state(Gst.State.PLAYING) == Gst.StateChangeReturn.FAILURE:
             raise TransportError("the H.264 encoder pipeline failed to start")
 
@@ -74,17 +84,28 @@ class H264Encoder:
 
     def encode(self, image: np.ndarray, capture_ns: int, timeout_s: float = 1.0) -> list[EncodedChunk]:
         """Push one frame and return the access units the encoder has ready (usually exactly this frame's)."""
+        self.push(image, capture_ns)
+        return self.pull(timeout_s)
+
+    def push(self, image: np.ndarray, capture_ns: int) -> None:
+        """Hand one frame to the encoder, which encodes it in its own thread; :meth:`pull` collects the result.
+        Pushing several encoders first and then pulling each encodes them side by side."""
         Gst = self._gst
-        img = np.ascontiguousarray(image)
+        img = np.asarray(image)
         if img.shape != (self.height, self.width, 3) or img.dtype != np.uint8:
             raise TransportError(
                 f"encoder expects ({self.height}, {self.width}, 3) uint8, got {img.shape} {img.dtype}"
             )
+        data = (
+            cv2.cvtColor(img, cv2.COLOR_RGB2YUV_I420).tobytes()
+            if self.i420
+            else np.ascontiguousarray(img).tobytes()
+        )
         with self._lock:
             pts = self._count * self._frame_ns
             self._count += 1
             self._pending_capture_ns.append(int(capture_ns))
-            buf = Gst.Buffer.new_wrapped(img.tobytes())
+            buf = Gst.Buffer.new_wrapped(data)
             buf.pts = pts
             buf.duration = self._frame_ns
             if self._force_key:
@@ -94,10 +115,17 @@ class H264Encoder:
                 self._src.send_event(Gst.Event.new_custom(Gst.EventType.CUSTOM_DOWNSTREAM, event))
             if self._src.emit("push-buffer", buf) != Gst.FlowReturn.OK:
                 raise TransportError("the H.264 encoder refused a frame")
+            self._pushed += 1
+
+    def pull(self, timeout_s: float = 1.0) -> list[EncodedChunk]:
+        """The access units ready, waiting up to ``timeout_s`` for the last pushed frame's."""
+        with self._lock:
             out = []
-            sample = self._sink.emit("try-pull-sample", int(timeout_s * 1e9))
+            wait = int(timeout_s * 1e9) if self._pushed > self._pulled else 0
+            sample = self._sink.emit("try-pull-sample", wait)
             while sample is not None:
                 out.append(self._chunk(sample))
+                self._pulled += 1
                 sample = self._sink.emit("try-pull-sample", 0)
             return out
 

@@ -80,8 +80,11 @@ def processed_rig(rig, proc):
     return Rig(rig.name, cams, rig.lidars, rig.occluders)
 
 
-def build_node(topo: Topology, name: str, *, source: Source | None = None, stage_log=None):
-    """The node object (CameraNode, CloudNode or DisplaySource) for node ``name``, not yet started."""
+def build_node(
+    topo: Topology, name: str, *, source: Source | None = None, stage_log=None, passthrough: bool = False
+):
+    """The node object (CameraNode, CloudNode or DisplaySource) for node ``name``, not yet started.
+    ``passthrough``: a display also hands over each camera's H.264 as it arrived (DisplaySource)."""
     spec = _spec(topo, name)
     if spec.kind == "camera":
         if source is None:
@@ -134,7 +137,7 @@ def build_node(topo: Topology, name: str, *, source: Source | None = None, stage
         )
         # says so in the log when no camera node accepts us (wrong CA or credentials)
         threading.Thread(target=meta.wait_connected, args=(5.0,), daemon=True).start()
-    return DisplaySource(inputs, spec.codec, stage_log=stage_log, metadata=meta)
+    return DisplaySource(inputs, spec.codec, stage_log=stage_log, metadata=meta, passthrough=passthrough)
 
 
 def run_node(

@@ -12,7 +12,13 @@ const HEADER_BYTES = 24;
 // comes from the ping with the smallest round trip, and never sits below what the chunks' send times prove
 // (a chunk cannot arrive before it was sent).
 const SAME_HOST = /^(127\.|localhost$|\[::1\]$|::1$)/.test(location.hostname);
-const state = { streams: [], byName: {}, clockOffsetMs: 0, minOffsetMs: -Infinity, bestRtt: Infinity, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null };
+const state = { streams: [], byName: {}, clockOffsetMs: 0, minOffsetMs: -Infinity, bestRtt: Infinity, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null,
+                rxBytes: 0, lastAckMs: 0, flow: null };
+// Flow control: the page tells the server how many binary bytes it has taken, at most every ACK_MS; a page that
+// falls behind (slow link, busy browser) then gets only what it can take, each stream skipping to its next key frame.
+const ACK_MS = 40;
+// A tile with no new frame for this long is marked stale.
+const STALE_MS = 2000;
 const $ = (id) => document.getElementById(id);
 
 function nowServerMs() { return performance.timeOrigin + performance.now() + state.clockOffsetMs; }
@@ -29,7 +35,8 @@ function makeTile(info, index) {
   tile.append(title, canvas);
   $("tiles").append(tile);
   const s = { info, index, tile, canvas, ctx: canvas.getContext("2d"), meta: title.querySelector(".meta"),
-              decoder: null, haveKey: false, frames: 0, presented: [], latencies: [], arrivals: [], toMeasure: null, errors: 0 };
+              decoder: null, haveKey: false, frames: 0, presented: [], latencies: [], arrivals: [], toMeasure: null, errors: 0,
+              log: [], skipped: 0, lastShownMs: performance.now() };
   if (!state.unsupported) s.decoder = makeDecoder(s);
   if (tile.classList.contains("novel")) attachDrag(s);
   return s;
@@ -70,7 +77,7 @@ function onChunk(buf) {
   }
   if (key) s.haveKey = true;
   if (s.decoder.state !== "configured") return;
-  if (s.decoder.decodeQueueSize > 4 && !key) return; // behind: skip to keep latency low
+  if (s.decoder.decodeQueueSize > 4 && !key) { s.haveKey = false; s.skipped++; return; } // behind: skip to the next key frame
   s.decoder.decode(new EncodedVideoChunk({ type: key ? "key" : "delta", timestamp: captureUs, data: new Uint8Array(buf, HEADER_BYTES) }));
 }
 
@@ -78,8 +85,12 @@ function animate() {
   const now = nowServerMs();
   for (const s of state.streams) {
     if (s.toMeasure !== null) {
-      s.latencies.push(now - s.toMeasure);
+      const lat = now - s.toMeasure;
+      s.latencies.push(lat);
       if (s.latencies.length > 100) s.latencies.shift();
+      s.log.push([performance.timeOrigin + performance.now(), lat]);
+      if (s.log.length > 5000) s.log.shift();
+      s.lastShownMs = performance.now();
       s.presented.push(performance.now());
       if (s.presented.length > 50) s.presented.shift();
       s.frames++;
@@ -102,9 +113,12 @@ function refreshReadouts() {
   $("latency").textContent = lat === null ? "–" : lat.toFixed(1);
   $("fps").textContent = fpsOf(primary).toFixed(1);
   const report = {};
+  const t = performance.now();
   for (const s of state.streams) {
     const m = median(s.latencies);
-    s.meta.textContent = `${fpsOf(s).toFixed(1)} fps · ${m === null ? "–" : m.toFixed(0)} ms`;
+    const stale = t - s.lastShownMs > STALE_MS;
+    s.tile.classList.toggle("stale", stale);
+    s.meta.textContent = stale ? `no frame for ${((t - s.lastShownMs) / 1000).toFixed(0)} s` : `${fpsOf(s).toFixed(1)} fps · ${m === null ? "–" : m.toFixed(0)} ms`;
     if (m !== null) report[s.info.name] = m;
   }
   send({ type: "latency_report", streams: report });
@@ -122,6 +136,25 @@ function renderStats(st) {
   $("stages").querySelector("tbody").innerHTML = Object.entries(st.stages_ms)
     .map(([k, v]) => `<tr><td>${k.replace(/_ms$/, "").replace(/_/g, " ")}</td><td>${v.toFixed(2)} ms</td></tr>`).join("");
   $("health").textContent = `lidar scans ${st.scans} · bad samples ${st.bad_samples} · clients ${st.clients}` + (st.error ? ` · ERROR ${st.error}` : "");
+  showFlow(st.client || null);
+}
+
+// What the server says about this page's own stream: degraded while it had to skip frames for this page.
+function showFlow(flow) {
+  state.flow = flow;
+  const el = $("degraded");
+  if (!el) return;
+  const local = state.streams.reduce((n, s) => n + s.skipped, 0);
+  const degraded = flow && flow.degraded;
+  el.hidden = !degraded;
+  if (degraded) el.textContent = `degraded: this browser or its link cannot take every frame; skipping to key frames (${flow.skipped + local} skipped, backlog ${flow.backlog_ms.toFixed(0)} ms)`;
+}
+
+function ack(force) {
+  const t = performance.now();
+  if (!force && t - state.lastAckMs < ACK_MS) return;
+  state.lastAckMs = t;
+  send({ type: "ack", bytes: state.rxBytes });
 }
 
 function buildControls(hello) {
@@ -189,8 +222,9 @@ function connect() {
   state.ws = ws;
   ws.onopen = () => { if (state.unsupported) return; $("status").textContent = "live"; $("status").className = "status live"; ping(); };
   ws.onclose = () => { if (!state.unsupported) $("status").textContent = "disconnected: retrying"; $("status").className = "status down"; setTimeout(connect, 1000); };
+  state.rxBytes = 0;
   ws.onmessage = (ev) => {
-    if (typeof ev.data !== "string") { onChunk(ev.data); return; }
+    if (typeof ev.data !== "string") { state.rxBytes += ev.data.byteLength; onChunk(ev.data); ack(false); return; }
     const msg = JSON.parse(ev.data);
     if (msg.type === "hello") {
       state.hello = msg; state.codec = msg.codec;
@@ -217,10 +251,14 @@ function connect() {
 // for tests and for the curious: window.teleview.summary()
 window.teleview = {
   state,
-  summary: () => Object.fromEntries(state.streams.map((s) => [s.info.name, { frames: s.frames, latency_ms: median(s.latencies), arrival_ms: median(s.arrivals), decode_queue: s.decoder ? s.decoder.decodeQueueSize : 0, fps: fpsOf(s), errors: s.errors }])),
+  summary: () => Object.fromEntries(state.streams.map((s) => [s.info.name, { frames: s.frames, latency_ms: median(s.latencies), arrival_ms: median(s.arrivals), decode_queue: s.decoder ? s.decoder.decodeQueueSize : 0, fps: fpsOf(s), errors: s.errors, skipped: s.skipped, stale: s.tile.classList.contains("stale") }])),
+  // every presented frame since the last call: stream -> [[wall ms, capture->glass ms], ...]
+  drain: () => Object.fromEntries(state.streams.map((s) => { const l = s.log; s.log = []; return [s.info.name, l]; })),
+  flow: () => state.flow,
 };
 
 connect();
 requestAnimationFrame(animate);
 setInterval(refreshReadouts, 1000);
 setInterval(ping, 2000);
+setInterval(() => ack(true), 100);
