@@ -29,7 +29,6 @@ import sys
 import tempfile
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -154,14 +153,9 @@ def _rss_mb(procs: list[psutil.Process]) -> float:
     return total / 2**20
 
 
-def _stats(url: str) -> dict:
-    base = url.split("?")[0].rstrip("/")
-    token = url.split("token=")[1] if "token=" in url else None
-    req = urllib.request.Request(base + "/api/stats")
-    if token:
-        req.add_header("Authorization", f"Bearer {token}")
-    with urllib.request.urlopen(req, timeout=5) as r:
-        return json.loads(r.read())
+def _stats(page) -> dict:
+    """The console's /api/stats, fetched by the page itself (its origin and token cookie; no proxy in between)."""
+    return page.evaluate("fetch('/api/stats', {cache: 'no-store'}).then((r) => r.json())")
 
 
 def _summarise(log: dict[str, list], duration_s: float) -> dict:
@@ -252,6 +246,11 @@ def run_scenario(name: str, duration_s: float, warmup_s: float, soak: bool = Fal
             demo_args = ["--port", str(port)]
     t_start = time.time()
     demo = Demo(demo_args, netns=netns)
+    extra_args = []
+    if (
+        netns
+    ):  # WebCodecs needs a secure context: plain http to a non-loopback address is one only when told so
+        extra_args = [f"--unsafely-treat-insecure-origin-as-secure={demo.url.split('/?')[0]}"]
     print(f"[{name}] demo up in {demo.startup_s:.1f} s at {demo.url}", flush=True)
     samples = []
     try:
@@ -260,12 +259,18 @@ def run_scenario(name: str, duration_s: float, warmup_s: float, soak: bool = Fal
                 str(Path(tmp.name) / "profile"),
                 executable_path=executable,
                 headless=True,
-                args=CHROMIUM_ARGS,
+                args=[*CHROMIUM_ARGS, *extra_args],
                 viewport={"width": 1600, "height": 900},
             )
             page = ctx.new_page()
             page.goto(demo.url)
-            page.wait_for_selector(".tile canvas", timeout=120_000)
+            try:
+                page.wait_for_selector(".tile canvas", timeout=60_000)
+            except Exception as exc:
+                status = page.evaluate(
+                    "document.getElementById('status') && document.getElementById('status').textContent"
+                )
+                raise RuntimeError(f"no tile on the page within 60 s (page status: {status!r})") from exc
             if name == "cpu4x":
                 cdp = ctx.new_cdp_session(page)
                 cdp.send("Emulation.setCPUThrottlingRate", {"rate": 4})
@@ -287,7 +292,7 @@ def run_scenario(name: str, duration_s: float, warmup_s: float, soak: bool = Fal
                     degraded_seen += 1
                 if time.monotonic() >= next_stats:
                     next_stats += 5.0 if not soak else 30.0
-                    snap = _stats(demo.url)
+                    snap = _stats(page)
                     procs = demo.processes()
                     samples.append(
                         {
@@ -461,7 +466,13 @@ def main() -> None:
     args = ap.parse_args()
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     result = {"benchmark": "demo", "what": __doc__.split("\n\n")[0], "targets": TARGETS, "soak": args.soak}
-    result["scenarios"] = [run_scenario(s, args.duration, args.warmup, args.soak) for s in scenarios]
+    result["scenarios"], result["failed_scenarios"] = [], {}
+    for s in scenarios:
+        try:
+            result["scenarios"].append(run_scenario(s, args.duration, args.warmup, args.soak))
+        except Exception as exc:  # noqa: BLE001 - a scenario that cannot run is reported, the others still run
+            print(f"[{s}] failed: {type(exc).__name__}: {exc}", flush=True)
+            result["failed_scenarios"][s] = f"{type(exc).__name__}: {str(exc)[:500]}"
     print("isolated pipeline ...", flush=True)
     result["isolated_stage_ms_median"] = isolated_pipeline(args.isolated_frames)
     result["verdicts"] = _verdicts(result)

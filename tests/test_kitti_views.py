@@ -222,12 +222,6 @@ def test_console_headless_kitti_object_writes_every_view(object_root, tmp_path):
 
 
 @pytest.mark.data
-@pytest.mark.xfail(
-    strict=True,
-    reason="the console engine keeps each stream at its first frame's size cut to even numbers (it crops larger "
-    "images, counts smaller ones as bad, and hands the cut images to headless runs) and stops before the views of "
-    "a finite source's last frame",
-)
 def test_console_headless_kitti_object_writes_each_frame_at_its_own_size(object_root, tmp_path):
     from teleview.console.run import run_headless
     from teleview.sensors.kitti import KittiObjectSource

@@ -121,6 +121,8 @@ class ConsoleEngine:
         self._view_busy = False
         self._views_done = 0
         self.last_images: dict[str, np.ndarray] = {}
+        #: called with a stream's name when its size changed (the server tells the pages)
+        self.on_stream_change: Callable[[str], None] | None = None
         self.error: BaseException | None = None
 
     # -- control ----------------------------------------------------------------------------------------------
@@ -154,6 +156,17 @@ class ConsoleEngine:
         for name in self.passthrough:
             if stream is None or name == stream:
                 self.source.request_key_frame(name)
+
+    def wait_idle(self, timeout_s: float = 10.0) -> bool:
+        """Wait until every frame taken from the source has been shown and its views computed; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._fresh or self._view_due or self._view_busy:
+                left = deadline - time.monotonic()
+                if left <= 0 or not any(t.is_alive() for t in self._threads[1:]):
+                    return False
+                self._cond.wait(timeout=min(left, 0.5))
+        return True
 
     def _clock_offset(self, first_capture_ns: int) -> int:
         """Wall-clock ns minus the source's capture ns. A source that paces itself says so (``wall_from_rig_ns``);
@@ -201,6 +214,8 @@ class ConsoleEngine:
                         self._latest[sample.camera] = sample
                         self._fresh.add(sample.camera)
                     self._cond.notify_all()
+            if self.lossless:  # a finite source's last frames still get their views
+                self.wait_idle(timeout_s=60.0)
         except Exception as exc:  # a source that dies ends the run; the page shows why
             log.exception("source failed")
             self.error = exc
@@ -272,13 +287,18 @@ class ConsoleEngine:
         """Show ``image`` as stream ``name``: count it, hand it to ``on_image``, and encode it (``wait``: and send
         its access units now; otherwise :meth:`_collect` does). True when a frame was handed to the encoder."""
         st = self.stats[name]
-        img = image[: st.height, : st.width]
-        if img.shape[:2] != (st.height, st.width):
+        if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 2:
             st.bad += 1
             return False
+        if image.shape[:2] != (st.height, st.width) and (
+            _even(image.shape[0]),
+            _even(image.shape[1]),
+        ) != (st.height, st.width):
+            self._resize(name, _even(image.shape[1]), _even(image.shape[0]))
+        img = image[: st.height, : st.width]
         self.last_images[name] = img
         if self.on_image is not None:
-            self.on_image(name, img, capture_ns)
+            self.on_image(name, image, capture_ns)
         if not encode:
             return False
         st.frames += 1
@@ -301,6 +321,17 @@ class ConsoleEngine:
         if wait:
             self._collect(name)
         return True
+
+    def _resize(self, name: str, width: int, height: int) -> None:
+        """Stream ``name`` changed size (a source whose frames carry their own rig): its encoder starts again at
+        the new size and ``on_stream_change(name)`` tells the pages."""
+        st = self.stats[name]
+        st.width, st.height = width, height
+        enc = self._encoders.pop(name, None)
+        if enc is not None:
+            enc.close()
+        if self.on_stream_change is not None:
+            self.on_stream_change(name)
 
     def _collect(self, name: str) -> None:
         """Send the access units stream ``name``'s encoder has made."""

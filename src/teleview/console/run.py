@@ -108,6 +108,7 @@ def run_headless(source: Source, out: Path, frames: int, view_rate_hz: float = 0
     engine.start()
     while counts.get(primary, 0) < frames and not engine.finished:
         time.sleep(0.01)
+    engine.wait_idle(timeout_s=60.0)  # the views of the last frame written
     engine.stop()
     wall_s = time.perf_counter() - t0
     snap = engine.snapshot()

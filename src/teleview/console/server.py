@@ -117,6 +117,7 @@ class ConsoleServer:
         self._runner: web.AppRunner | None = None
         self._stats_task: asyncio.Task | None = None
         engine.on_chunk = self.publish_threadsafe
+        engine.on_stream_change = self._stream_changed_threadsafe
 
     # -- security ---------------------------------------------------------------------------------------------
     @web.middleware
@@ -250,6 +251,18 @@ class ConsoleServer:
                     await client.ws.send_str(payload)
             except (ConnectionResetError, RuntimeError):
                 return
+
+    def _stream_changed_threadsafe(self, stream: str) -> None:
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self._stream_changed, stream)
+
+    def _stream_changed(self, stream: str) -> None:
+        """Tell every page a stream's new size; each waits for its next key frame (made at the new size)."""
+        text = json.dumps({"type": "stream", **self.engine.stats[stream].as_dict()})
+        for client in list(self.clients):
+            client.waiting_key.add(stream)
+            if not client.queue.full():
+                client.queue.put_nowait(text)
 
     def publish_threadsafe(self, stream: str, chunk: EncodedChunk) -> None:
         if self.loop is not None:

@@ -25,6 +25,7 @@ function nowServerMs() { return performance.timeOrigin + performance.now() + sta
 function median(a) { if (!a.length) return null; const s = [...a].sort((x, y) => x - y); return s[Math.floor(s.length / 2)]; }
 
 function makeTile(info, index) {
+  const first = info;
   const tile = document.createElement("div");
   tile.className = "tile" + (info.kind === "view" && state.hello.novel_views[info.name] ? " novel" : "");
   tile.dataset.stream = info.name;
@@ -34,7 +35,18 @@ function makeTile(info, index) {
   canvas.width = info.width; canvas.height = info.height;
   tile.append(title, canvas);
   $("tiles").append(tile);
-  const s = { info, index, tile, canvas, ctx: canvas.getContext("2d"), meta: title.querySelector(".meta"),
+  // the canvas holds the pixels it is shown with (its laid-out size on this screen, at most the stream's own):
+  // drawing scales each frame once, and the page composites no more pixels than the screen shows
+  const fit = () => {
+    const info = (state.byName[tile.dataset.stream] || { info: first }).info;
+    const k = Math.min(1, (canvas.getBoundingClientRect().width * (window.devicePixelRatio || 1)) / info.width);
+    const w = Math.max(2, Math.round(info.width * (k > 0 ? k : 1))), h = Math.max(2, Math.round(info.height * w / info.width));
+    if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+  };
+  fit();
+  if (typeof ResizeObserver !== "undefined") new ResizeObserver(fit).observe(tile);
+  tile.fit = fit;
+  const s = { info, index, tile, canvas, ctx: canvas.getContext("2d", { alpha: false }), meta: title.querySelector(".meta"),
               decoder: null, haveKey: false, frames: 0, presented: [], latencies: [], arrivals: [], toMeasure: null, errors: 0,
               log: [], skipped: 0, lastShownMs: performance.now() };
   if (!state.unsupported) s.decoder = makeDecoder(s);
@@ -233,6 +245,14 @@ function connect() {
       state.streams = msg.streams.map(makeTile);
       state.byName = Object.fromEntries(state.streams.map((s) => [s.info.name, s]));
       buildControls(msg);
+    } else if (msg.type === "stream") {  // a stream changed size: new canvas size, a new decoder at its next key frame
+      const s = state.byName[msg.name];
+      if (s) {
+        s.info = { ...s.info, ...msg };
+        s.tile.fit();
+        if (s.decoder && s.decoder.state !== "closed") s.decoder.close();
+        s.decoder = null; s.haveKey = false;
+      }
     } else if (msg.type === "stats") {
       renderStats(msg);
     } else if (msg.type === "pong") {
