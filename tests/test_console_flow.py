@@ -7,6 +7,7 @@ bounded by its queue only; a page that catches up gets key frames asked for."""
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from types import SimpleNamespace
 
@@ -22,10 +23,11 @@ class _Engine:
         self.stats = {"cam": None, "view": None}
         self.producer = SimpleNamespace(augmentations={}, novel_views={})
         self.on_chunk = None
-        self.key_requests: list[str | None] = []
+        self.key_requests: list[tuple[str | None, int]] = []
+        self.low_tier = False
 
-    def request_key_frame(self, stream=None):
-        self.key_requests.append(stream)
+    def request_key_frame(self, stream=None, tier=0):
+        self.key_requests.append((stream, tier))
 
 
 def _client():
@@ -36,10 +38,16 @@ def _chunk(key: bool, n: int = 1000, t: int = 0) -> EncodedChunk:
     return EncodedChunk(b"\x00" * n, key, t, 2, 2)
 
 
-def _drain(q: asyncio.Queue) -> list[dict]:
+def _drain(q: asyncio.Queue, text: list | None = None) -> list[dict]:
+    """The chunks queued for a page (headers); text messages go to ``text`` when given."""
     out = []
     while not q.empty():
-        out.append(unpack_header(q.get_nowait()))
+        m = q.get_nowait()
+        if isinstance(m, str):
+            if text is not None:
+                text.append(json.loads(m))
+            continue
+        out.append(unpack_header(m))
     return out
 
 
@@ -90,7 +98,7 @@ def test_a_page_behind_skips_to_the_next_key_frame_and_is_told_it_is_degraded(mo
     assert _drain(c.queue) == [] and c.skipped == 3
     # the page catches up (acks everything): the skipped streams get key frames asked for, and resume at one
     s._ack(c, f'{{"type": "ack", "bytes": {c.sent_bytes}}}')
-    assert set(s.engine.key_requests) == {"cam", "view"}
+    assert set(s.engine.key_requests) == {("cam", 0), ("view", 0)}
     s._publish("cam", _chunk(False))
     assert _drain(c.queue) == []  # a delta frame of a waiting stream is never sent (it could not be decoded)
     s._publish("cam", _chunk(True))
@@ -118,3 +126,40 @@ def test_backlog_counts_only_unacknowledged_bytes(monkeypatch):
     s._ack(c, f'{{"type": "ack", "bytes": {10 * size}}}')  # more than was sent: capped
     assert c.acked_bytes == c.sent_bytes and c.backlog_s(now[0]) == 0.0
     assert time.monotonic() == now[0]
+
+
+def test_a_page_behind_for_long_moves_to_the_low_tier_and_back(monkeypatch):
+    now = [0.0]
+    monkeypatch.setattr(srv.time, "monotonic", lambda: now[0])
+    s = srv.ConsoleServer(_Engine())
+    c = _client()
+    s.clients.add(c)
+    c.waiting_key.clear()
+    s._ack(c, '{"type": "ack", "bytes": 0}')
+    s._publish("cam", _chunk(True))
+    text: list = []
+    _drain(c.queue)
+    # behind (nothing acknowledged) for longer than DOWNGRADE_S: the page is moved to the low tier and told so
+    t = 0.0
+    while c.tier == 0 and t < 3 * srv.DOWNGRADE_S:
+        t += 0.04
+        now[0] = t
+        s._publish("cam", _chunk(False))
+    assert c.tier == 1 and s.engine.low_tier and 1.0 <= t <= srv.DOWNGRADE_S + srv.BACKLOG_S + 0.1
+    assert ("cam", 1) in s.engine.key_requests or (None, 1) in s.engine.key_requests
+    _drain(c.queue, text)
+    assert {"type": "tier", "tier": 1} in text
+    s._ack(c, f'{{"type": "ack", "bytes": {c.sent_bytes}}}')  # caught up
+    s._publish("cam", _chunk(True))  # the full tier's chunks no longer go to it
+    s._publish(
+        "cam", _chunk(False), 1
+    )  # the low tier's delta before its first key frame: not decodable, not sent
+    assert _drain(c.queue) == []
+    s._publish("cam", _chunk(True), 1)
+    assert [h["key"] for h in _drain(c.queue)] == [True]
+    # keeping up on the low tier for UPGRADE_S: it tries the full tier again
+    for _ in range(3):
+        now[0] += srv.UPGRADE_S / 2
+        s._ack(c, f'{{"type": "ack", "bytes": {c.sent_bytes}}}')
+        s._publish("cam", _chunk(False), 1)
+    assert c.tier == 0 and not s.engine.low_tier

@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from teleview.sensors import Frame, Scan, Source
@@ -26,7 +27,16 @@ from teleview.transport.h264_encoder import EncodedChunk, H264Encoder
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ConsoleEngine", "StreamStats"]
+__all__ = ["ConsoleEngine", "StreamStats", "LOW_TIER_SCALE", "low_tier_bitrate_kbit_s"]
+
+#: the low tier (pages on a slow link or a slow browser): every stream at this fraction of its size
+LOW_TIER_SCALE = 0.5
+
+
+def low_tier_bitrate_kbit_s(width: int, height: int, full_kbit_s: int) -> int:
+    """The low tier's bitrate for a stream of ``width`` x ``height`` (its low size): 30 % of the full bitrate's
+    bits per pixel at 1280x720, at least 120 kbit/s; the demo's six streams then take about 1.3 Mbit/s."""
+    return int(max(120, round(full_kbit_s * width * height / (1280 * 720) * 0.3)))
 
 
 @dataclass
@@ -123,6 +133,10 @@ class ConsoleEngine:
         self.last_images: dict[str, np.ndarray] = {}
         #: called with a stream's name when its size changed (the server tells the pages)
         self.on_stream_change: Callable[[str], None] | None = None
+        #: while True (a page is on the low tier) every stream is also encoded small, to ``on_low_chunk``
+        self.low_tier = False
+        self.on_low_chunk: Callable[[str, EncodedChunk], None] | None = None
+        self._low: dict[str, H264Encoder] = {}
         self.error: BaseException | None = None
 
     # -- control ----------------------------------------------------------------------------------------------
@@ -142,14 +156,20 @@ class ConsoleEngine:
         for t in self._threads:
             t.join(timeout=5)
         self.source.close()
-        for enc in self._encoders.values():
+        for enc in [*self._encoders.values(), *self._low.values()]:
             enc.close()
 
     @property
     def finished(self) -> bool:
         return self._stop.is_set() or (bool(self._threads) and not any(t.is_alive() for t in self._threads))
 
-    def request_key_frame(self, stream: str | None = None) -> None:
+    def request_key_frame(self, stream: str | None = None, tier: int = 0) -> None:
+        """The next access unit of ``stream`` (every stream when None) on ``tier`` (0 full, 1 low) is a key frame."""
+        if tier == 1:
+            for name, enc in self._low.items():
+                if stream is None or name == stream:
+                    enc.request_key_frame()
+            return
         for name, enc in self._encoders.items():
             if stream is None or name == stream:
                 enc.request_key_frame()
@@ -299,6 +319,8 @@ class ConsoleEngine:
         self.last_images[name] = img
         if self.on_image is not None:
             self.on_image(name, image, capture_ns)
+        if self.low_tier and self.encode and self.on_low_chunk is not None:
+            self._encode_low(name, img, capture_ns)
         if not encode:
             return False
         st.frames += 1
@@ -321,6 +343,27 @@ class ConsoleEngine:
         if wait:
             self._collect(name)
         return True
+
+    def _encode_low(self, name: str, img: np.ndarray, capture_ns: int) -> None:
+        """Encode ``img`` on the low tier (LOW_TIER_SCALE of its size, low bitrate) and send it."""
+        st = self.stats[name]
+        lw = max(2, _even(round(st.width * LOW_TIER_SCALE)))
+        lh = max(2, _even(round(st.height * LOW_TIER_SCALE)))
+        enc = self._low.get(name)
+        if enc is None or (enc.width, enc.height) != (lw, lh):
+            if enc is not None:
+                enc.close()
+            fps = self.rig.cameras[name].rate_hz if name in self.rig.cameras else self._view_fps()
+            enc = self._low[name] = H264Encoder(
+                lw,
+                lh,
+                fps=fps,
+                bitrate_kbit_s=low_tier_bitrate_kbit_s(lw, lh, self.bitrate_kbit_s),
+                key_interval=max(1, round(fps)),
+            )
+        small = cv2.resize(img, (lw, lh), interpolation=cv2.INTER_AREA)
+        for chunk in enc.encode(small, self.capture_wall_ns(capture_ns)):
+            self.on_low_chunk(name, chunk)
 
     def _resize(self, name: str, width: int, height: int) -> None:
         """Stream ``name`` changed size (a source whose frames carry their own rig): its encoder starts again at

@@ -158,20 +158,20 @@ class ImmersiveServer(ConsoleServer):
         elif ctl.type == "report":
             self.page_report = ctl.body
 
-    def _publish(self, stream: str, chunk) -> None:
+    def _publish(self, stream: str, chunk, tier: int = 0) -> None:
         if self.session is not None and self.session.attempt_over(self.task):
             self.session.finish_attempt(
                 self.task
             )  # every target reached, or the time limit: rows written now
             self._study_step()
-        if stream == "stereo":
+        if stream == "stereo" and tier == 0:
             state = self.task.frame_state(chunk.capture_ns - (self.engine.offset_ns or 0))
             if state is not None:
                 text = json.dumps({"type": "frame", "capture_us": chunk.capture_ns // 1000, **state})
                 for client in list(self.clients):
                     if not client.queue.full():
                         client.queue.put_nowait(text)
-        super()._publish(stream, chunk)
+        super()._publish(stream, chunk, tier)
 
     def snapshot(self) -> dict:
         snap = super().snapshot()

@@ -44,6 +44,10 @@ BACKLOG_BYTES = 1 << 20
 DEGRADED_HOLD_S = 2.0
 #: at most one key frame asked for per stream and page in this many seconds when a skipping page catches up
 KEY_REQUEST_INTERVAL_S = 0.5
+#: a page behind for this long on the full tier moves to the low tier (every stream smaller, at a low bitrate)
+DOWNGRADE_S = 1.0
+#: a page that kept up on the low tier this long tries the full tier again (doubled after each failed try)
+UPGRADE_S = 15.0
 
 __all__ = ["ConsoleServer"]
 
@@ -68,6 +72,12 @@ class _Client:
     inflight: collections.deque = field(default_factory=collections.deque)
     last_skip: float = -1e9
     key_asked: dict = field(default_factory=dict)
+    #: 0: the full streams; 1: the low tier (a slow link or browser)
+    tier: int = 0
+    #: since when the page has been behind (None while it keeps up), and since when on its tier
+    behind_since: float | None = None
+    tier_since: float = 0.0
+    upgrade_fails: int = 0
 
     def backlog_s(self, now: float) -> float:
         return now - self.inflight[0][1] if self.inflight else 0.0
@@ -84,7 +94,8 @@ class _Client:
     def flow(self, now: float) -> dict:
         """What the page is told about its own stream: backlog, skips, degraded."""
         return {
-            "degraded": self.degraded(now),
+            "degraded": self.degraded(now) or self.tier > 0,
+            "tier": self.tier,
             "skipped": self.skipped,
             "dropped": self.dropped,
             "backlog_ms": round(self.backlog_s(now) * 1e3, 1),
@@ -117,6 +128,7 @@ class ConsoleServer:
         self._runner: web.AppRunner | None = None
         self._stats_task: asyncio.Task | None = None
         engine.on_chunk = self.publish_threadsafe
+        engine.on_low_chunk = self.publish_low_threadsafe
         engine.on_stream_change = self._stream_changed_threadsafe
 
     # -- security ---------------------------------------------------------------------------------------------
@@ -198,6 +210,7 @@ class ConsoleServer:
                     )
         finally:
             self.clients.discard(client)
+            self.engine.low_tier = any(c.tier == 1 for c in self.clients)
             sender.cancel()
         return ws
 
@@ -215,7 +228,7 @@ class ConsoleServer:
             for stream in list(client.waiting_key):
                 if now - client.key_asked.get(stream, -1e9) > KEY_REQUEST_INTERVAL_S:
                     client.key_asked[stream] = now
-                    self.engine.request_key_frame(stream)
+                    self.engine.request_key_frame(stream, client.tier)
         return True
 
     async def _control(self, client: _Client, text: str) -> None:
@@ -268,23 +281,59 @@ class ConsoleServer:
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self._publish, stream, chunk)
 
-    def _publish(self, stream: str, chunk: EncodedChunk) -> None:
-        seq = self._seq[stream] = self._seq[stream] + 1
-        message = pack_chunk(
-            self.stream_names.index(stream), chunk.key, seq, chunk.capture_ns, time.time_ns(), chunk.data
-        )
+    def publish_low_threadsafe(self, stream: str, chunk: EncodedChunk) -> None:
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self._publish, stream, chunk, 1)
+
+    def _set_tier(self, client: _Client, tier: int, now: float) -> None:
+        """Move a page to ``tier``: it is told first, then gets each stream from that tier's next key frame."""
+        if client.tier == 0 and tier == 1 and client.tier_since > 0 and now - client.tier_since < 30.0:
+            client.upgrade_fails += 1  # the full tier failed again soon after a try: wait longer next time
+        client.tier, client.tier_since, client.behind_since = tier, now, None
+        client.waiting_key = set(self.stream_names)
+        try:
+            client.queue.put_nowait(json.dumps({"type": "tier", "tier": tier}))
+        except asyncio.QueueFull:
+            pass
+        self.engine.low_tier = any(c.tier == 1 for c in self.clients)
+        self.engine.request_key_frame(None, tier)
+
+    def _publish(self, stream: str, chunk: EncodedChunk, tier: int = 0) -> None:
         now = time.monotonic()
+        message = None
         for client in list(self.clients):
+            if client.tier != tier:
+                continue
+            if message is None:
+                seq = self._seq[stream] = self._seq[stream] + 1
+                message = pack_chunk(
+                    self.stream_names.index(stream),
+                    chunk.key,
+                    seq,
+                    chunk.capture_ns,
+                    time.time_ns(),
+                    chunk.data,
+                )
             backlog = client.backlog_s(now)
-            behind = client.acks > 0 and (
-                backlog > BACKLOG_S or client.sent_bytes - client.acked_bytes > BACKLOG_BYTES
-            )
+            unacked = client.sent_bytes - client.acked_bytes
+            behind = client.acks > 0 and (backlog > BACKLOG_S or unacked > BACKLOG_BYTES)
+            if client.acks:
+                if not behind:
+                    client.behind_since = None
+                    if client.tier == 0 and client.upgrade_fails and now - client.tier_since > 30.0:
+                        client.upgrade_fails = 0
+                    if client.tier == 1 and now - client.tier_since > UPGRADE_S * 2**client.upgrade_fails:
+                        self._set_tier(client, 0, now)
+                        continue
+                elif client.behind_since is None:
+                    client.behind_since = now
+                elif client.tier == 0 and now - client.behind_since > DOWNGRADE_S:
+                    self._set_tier(client, 1, now)
+                    continue
             if stream in client.waiting_key:
                 if not chunk.key:
                     continue
-                if behind and (
-                    backlog > KEY_BACKLOG_S or client.sent_bytes - client.acked_bytes > BACKLOG_BYTES
-                ):
+                if behind and (backlog > KEY_BACKLOG_S or unacked > BACKLOG_BYTES):
                     client.skipped += 1  # even a key frame waits until the page has caught up
                     client.last_skip = now
                     continue
@@ -300,7 +349,7 @@ class ConsoleServer:
                 client.dropped += 1
                 client.last_skip = now
                 client.waiting_key.add(stream)
-                self.engine.request_key_frame(stream)
+                self.engine.request_key_frame(stream, tier)
                 continue
             client.sent_bytes += len(message)
             if client.acks:

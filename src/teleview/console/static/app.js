@@ -13,7 +13,7 @@ const HEADER_BYTES = 24;
 // (a chunk cannot arrive before it was sent).
 const SAME_HOST = /^(127\.|localhost$|\[::1\]$|::1$)/.test(location.hostname);
 const state = { streams: [], byName: {}, clockOffsetMs: 0, minOffsetMs: -Infinity, bestRtt: Infinity, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null,
-                rxBytes: 0, lastAckMs: 0, flow: null };
+                rxBytes: 0, lastAckMs: 0, flow: null, tier: 0 };
 // Flow control: the page tells the server how many binary bytes it has taken, at most every ACK_MS; a page that
 // falls behind (slow link, busy browser) then gets only what it can take, each stream skipping to its next key frame.
 const ACK_MS = 40;
@@ -130,7 +130,7 @@ function refreshReadouts() {
     const m = median(s.latencies);
     const stale = t - s.lastShownMs > STALE_MS;
     s.tile.classList.toggle("stale", stale);
-    s.meta.textContent = stale ? `no frame for ${((t - s.lastShownMs) / 1000).toFixed(0)} s` : `${fpsOf(s).toFixed(1)} fps · ${m === null ? "–" : m.toFixed(0)} ms`;
+    s.meta.textContent = stale ? `no frame for ${((t - s.lastShownMs) / 1000).toFixed(0)} s` : `${fpsOf(s).toFixed(1)} fps · ${m === null ? "–" : m.toFixed(0)} ms` + (state.tier ? " · low" : "");
     if (m !== null) report[s.info.name] = m;
   }
   send({ type: "latency_report", streams: report });
@@ -159,7 +159,8 @@ function showFlow(flow) {
   const local = state.streams.reduce((n, s) => n + s.skipped, 0);
   const degraded = flow && flow.degraded;
   el.hidden = !degraded;
-  if (degraded) el.textContent = `degraded: this browser or its link cannot take every frame; skipping to key frames (${flow.skipped + local} skipped, backlog ${flow.backlog_ms.toFixed(0)} ms)`;
+  if (degraded) el.textContent = (flow.tier ? "degraded: reduced size and quality, " : "degraded: ") +
+    `this browser or its link cannot take every frame; skipping to key frames (${flow.skipped + local} skipped, backlog ${flow.backlog_ms.toFixed(0)} ms)`;
 }
 
 function ack(force) {
@@ -245,6 +246,12 @@ function connect() {
       state.streams = msg.streams.map(makeTile);
       state.byName = Object.fromEntries(state.streams.map((s) => [s.info.name, s]));
       buildControls(msg);
+    } else if (msg.type === "tier") {  // the server moved this page to the full (0) or low (1) tier: new decoders at the next key frames
+      state.tier = msg.tier;
+      for (const s of state.streams) {
+        if (s.decoder && s.decoder.state !== "closed") s.decoder.close();
+        s.decoder = null; s.haveKey = false;
+      }
     } else if (msg.type === "stream") {  // a stream changed size: new canvas size, a new decoder at its next key frame
       const s = state.byName[msg.name];
       if (s) {
