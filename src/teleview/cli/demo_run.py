@@ -140,24 +140,49 @@ def run_live(
     cameras. Returns the console's final stats."""
     from rich.console import Console
     from rich.live import Live
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from teleview.console.run import serve
     from teleview.sim import SimSource
 
     console = Console()
-    if transport:
-        from teleview.cli.demo_transport import TransportedSource
-        from teleview.sim import SimConfig
+    first = not kernels_cached()
+    if first:
+        console.print(
+            "first start: teleview compiles its numba kernels once (the simulator's and the view pipeline's, "
+            "about a minute on two cores); later starts load them from the cache and take seconds"
+        )
+    progress = Progress(
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+    )
+    progress.start()
+    step = progress.add_task("starting the simulated site (its own process) and the operator's display node")
+    try:
+        if transport:
+            from teleview.cli.demo_transport import TransportedSource
+            from teleview.sim import SimConfig
 
-        cameras = [c.name for c in SimConfig(seed=seed).cameras]
-        spec = f"sim:seed={seed},width={width},height={height},realtime=true"
-        with console.status("starting the simulated site (its own process) and the operator's display node"):
+            cameras = [c.name for c in SimConfig(seed=seed).cameras]
+            spec = f"sim:seed={seed},width={width},height={height},realtime=true"
             source = TransportedSource(spec, cameras)
-    else:
-        source = SimSource(duration_s=duration_s or None, realtime=True, drift=_drift(seed, width, height))
-    if rerun_spawn:
-        source = _RerunTee(source)
+        else:
+            source = SimSource(
+                duration_s=duration_s or None, realtime=True, drift=_drift(seed, width, height)
+            )
+        if rerun_spawn:
+            source = _RerunTee(source)
+        progress.update(
+            step,
+            description="preparing the view pipeline" + (" (compiling its kernels)" if first else ""),
+        )
+    except BaseException:
+        progress.stop()
+        raise
 
     def table(snap: dict) -> Table:
         t = Table(title="teleview demo: simulated mine drift (Ctrl-C to stop)")
@@ -181,7 +206,13 @@ def run_live(
         return t
 
     live = Live(console=console, refresh_per_second=4)
-    with live:
+
+    def ready(url: str) -> None:
+        progress.stop()
+        console.print(f"[bold]teleview console at {url}[/bold]  (open it in a browser)")
+        live.start()
+
+    try:
         return serve(
             source,
             host=host,
@@ -189,8 +220,22 @@ def run_live(
             token=token,
             view_rate_hz=view_rate_hz,
             duration_s=duration_s,
-            on_url=lambda url: console.print(
-                f"[bold]teleview console at {url}[/bold]  (open it in a browser)"
-            ),
+            on_url=ready,
             on_tick=lambda snap: live.update(table(snap)),
         )
+    finally:
+        progress.stop()
+        live.stop()
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds teleview's compiled kernels (so a start needs no compilation): the index files
+    numba writes beside the modules (``__pycache__``) or under ``NUMBA_CACHE_DIR``."""
+    import os
+
+    import teleview
+
+    roots = [Path(teleview.__file__).parent]
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        roots = [Path(os.environ["NUMBA_CACHE_DIR"])]
+    return any(any(root.rglob("*novel._splat*.nbi")) for root in roots)

@@ -101,7 +101,8 @@ class TransportedSource(Source):
         path = Path(self._dir.name) / "topology.toml"
         path.write_text(text)
         self._log = open(Path(self._dir.name) / "site.log", "w+b")  # noqa: SIM115 - closed in close()
-        self.display = build_node(topo, "operator", passthrough=True)
+        # the site may take a minute on its first start (kernel compilation): no warning before the start timeout
+        self.display = build_node(topo, "operator", passthrough=True, connect_wait_s=start_timeout_s)
         # the site is its own process (its own interpreter and threads), as on the machine; it dies with us
         self.site = subprocess.Popen(
             [sys.executable, "-m", "teleview.cli.main", "node", "site", "--topology", str(path), "--quiet"],

@@ -60,7 +60,11 @@ class _NoViews:
 
 
 class ImmersiveServer(ConsoleServer):
-    """Serve a :class:`RemoteTask` through a :class:`ConsoleEngine` running a :class:`TaskSource`."""
+    """Serve a :class:`RemoteTask` through a :class:`ConsoleEngine` running a :class:`TaskSource`. A page that falls
+    behind skips to key frames (flow control, as on the console) but stays on the full tier: its projection spheres
+    are laid out for the stereo stream's own size."""
+
+    low_tier_allowed = False
 
     def __init__(
         self, engine: ConsoleEngine, task: RemoteTask, host="127.0.0.1", port=8090, token=None, session=None

@@ -106,6 +106,9 @@ class _Client:
 class ConsoleServer:
     """Serve ``engine``'s streams to browsers. ``token`` is required when ``host`` is not loopback."""
 
+    #: a page that stays behind may be moved to the low tier (smaller streams at a low bitrate)
+    low_tier_allowed = True
+
     def __init__(
         self, engine: ConsoleEngine, host: str = "127.0.0.1", port: int = 8080, token: str | None = None
     ):
@@ -327,7 +330,7 @@ class ConsoleServer:
                         continue
                 elif client.behind_since is None:
                     client.behind_since = now
-                elif client.tier == 0 and now - client.behind_since > DOWNGRADE_S:
+                elif client.tier == 0 and self.low_tier_allowed and now - client.behind_since > DOWNGRADE_S:
                     self._set_tier(client, 1, now)
                     continue
             if stream in client.waiting_key:

@@ -92,7 +92,9 @@ class CameraModel:
         if k.shape != (3, 3) or not np.all(np.isfinite(k)):
             raise ValueError(f"camera {self.name!r}: K must be a finite 3x3 matrix, got shape {k.shape}")
         if k[0, 0] <= 0 or k[1, 1] <= 0:
-            raise ValueError(f"camera {self.name!r}: focal lengths must be positive, got fx={k[0, 0]}, fy={k[1, 1]}")
+            raise ValueError(
+                f"camera {self.name!r}: focal lengths must be positive, got fx={k[0, 0]}, fy={k[1, 1]}"
+            )
         d = np.array(self.dist, dtype=np.float64).reshape(-1)
         if self.model == PINHOLE:
             if d.size not in _PINHOLE_DIST_LENGTHS and d.size != 14:
@@ -102,21 +104,29 @@ class CameraModel:
                 )
             if d.size == 14:
                 if np.any(d[12:] != 0):
-                    raise ValueError(f"camera {self.name!r}: tilted-sensor coefficients (tauX, tauY) are not supported")
+                    raise ValueError(
+                        f"camera {self.name!r}: tilted-sensor coefficients (tauX, tauY) are not supported"
+                    )
                 d = d[:12]
         elif self.model == FISHEYE:
             if d.size not in (0, 4):
-                raise ValueError(f"camera {self.name!r}: fisheye distortion must have 4 coefficients (k1..k4), got {d.size}")
+                raise ValueError(
+                    f"camera {self.name!r}: fisheye distortion must have 4 coefficients (k1..k4), got {d.size}"
+                )
             d = _dist12(d)[:4]
         else:
-            raise ValueError(f"camera {self.name!r}: model must be 'pinhole' or 'fisheye', got {self.model!r}")
+            raise ValueError(
+                f"camera {self.name!r}: model must be 'pinhole' or 'fisheye', got {self.model!r}"
+            )
         if not np.all(np.isfinite(d)):
             raise ValueError(f"camera {self.name!r}: distortion coefficients must be finite")
         pose = np.array(self.world_from_camera, dtype=np.float64)
         if pose.shape != (4, 4):
             raise ValueError(f"camera {self.name!r}: world_from_camera must be 4x4, got {pose.shape}")
         if int(self.width) <= 0 or int(self.height) <= 0:
-            raise ValueError(f"camera {self.name!r}: image size must be positive, got {self.width}x{self.height}")
+            raise ValueError(
+                f"camera {self.name!r}: image size must be positive, got {self.width}x{self.height}"
+            )
         for arr in (k, d, pose):
             arr.setflags(write=False)
         object.__setattr__(self, "K", k)

@@ -110,7 +110,9 @@ class Rig:
         try:
             return self.cameras[name].model
         except KeyError:
-            raise KeyError(f"rig {self.name!r} has no camera {name!r}; it has {sorted(self.cameras)}") from None
+            raise KeyError(
+                f"rig {self.name!r} has no camera {name!r}; it has {sorted(self.cameras)}"
+            ) from None
 
     def lidar(self, name: str) -> LidarSpec:
         try:

@@ -81,10 +81,17 @@ def processed_rig(rig, proc):
 
 
 def build_node(
-    topo: Topology, name: str, *, source: Source | None = None, stage_log=None, passthrough: bool = False
+    topo: Topology,
+    name: str,
+    *,
+    source: Source | None = None,
+    stage_log=None,
+    passthrough: bool = False,
+    connect_wait_s: float = 5.0,
 ):
     """The node object (CameraNode, CloudNode or DisplaySource) for node ``name``, not yet started.
-    ``passthrough``: a display also hands over each camera's H.264 as it arrived (DisplaySource)."""
+    ``passthrough``: a display also hands over each camera's H.264 as it arrived (DisplaySource);
+    ``connect_wait_s``: a display says so in the log when no camera node accepted it within this time."""
     spec = _spec(topo, name)
     if spec.kind == "camera":
         if source is None:
@@ -136,7 +143,7 @@ def build_node(
             topo.name, connect=topo.metadata_endpoints(), security=topo.metadata_security("connector")
         )
         # says so in the log when no camera node accepts us (wrong CA or credentials)
-        threading.Thread(target=meta.wait_connected, args=(5.0,), daemon=True).start()
+        threading.Thread(target=meta.wait_connected, args=(connect_wait_s,), daemon=True).start()
     return DisplaySource(inputs, spec.codec, stage_log=stage_log, metadata=meta, passthrough=passthrough)
 
 

@@ -38,7 +38,17 @@ const state = {
   study: null, presented: 0, presentTimes: [], videoLatency: [], controlLatency: [], controlLatencyNextFrame: [], lastDrawn: null, frameMs: [], renderMs: [], lastRaf: null,
   rejected: 0, errors: 0, unsupported: null, arrival: [], decoded: [], controlSplit: [], video: null, stereoIndex: 0, skipped: 0,
   dirty: true, rendered: 0, displayFrames: 0, trace: new Map(), // capture_us -> where each stereo frame was when (server-clock ms): see traceOf()
+  rxBytes: 0, lastAckMs: 0, flow: null,
 };
+// Flow control, as on the console: the page tells the server how many binary bytes it has taken (at most every
+// ACK_MS); a page that falls behind then gets only what it can take, the stream skipping to its next key frame.
+const ACK_MS = 40;
+function ack(force) {
+  const t = performance.now();
+  if (!force && t - state.lastAckMs < ACK_MS) return;
+  state.lastAckMs = t;
+  send({ type: "ack", bytes: state.rxBytes });
+}
 const nowServerMs = () => performance.timeOrigin + performance.now() + state.clockOffsetMs;
 
 // -- three.js scene -----------------------------------------------------------------------------------------------
@@ -547,8 +557,9 @@ function connect() {
   state.ws = ws;
   ws.onopen = () => { if (!state.unsupported) { $("status").textContent = "live"; $("status").className = "status live"; } ping(); };
   ws.onclose = () => { if (!state.unsupported) $("status").textContent = "disconnected: retrying"; $("status").className = "status down"; setTimeout(connect, 1000); };
+  state.rxBytes = 0;
   ws.onmessage = (ev) => {
-    if (typeof ev.data !== "string") { onChunk(ev.data); return; }
+    if (typeof ev.data !== "string") { state.rxBytes += ev.data.byteLength; onChunk(ev.data); ack(false); return; }
     const msg = JSON.parse(ev.data);
     if (msg.type === "hello") { onHello(msg); if (msg.study) showStudy(msg.study); }
     else if (msg.type === "study_step") showStudy(msg);
@@ -559,6 +570,13 @@ function connect() {
       const t1 = performance.timeOrigin + performance.now(), rtt = t1 - msg.client_ms;
       if (rtt < state.bestRtt) { state.bestRtt = rtt; if (!SAME_HOST) state.clockOffsetMs = msg.server_ns / 1e6 - (msg.client_ms + t1) / 2; }
     } else if (msg.type === "error") { state.rejected++; console.warn("server rejected a control message:", msg.message); }
+    else if (msg.type === "stats" && msg.client) {
+      state.flow = msg.client;
+      if (!state.unsupported && state.ws && state.ws.readyState === WebSocket.OPEN) {
+        $("status").textContent = msg.client.degraded ? `live, degraded: skipping to key frames (${msg.client.skipped} skipped)` : "live";
+        $("status").className = "status " + (msg.client.degraded ? "degraded" : "live");
+      }
+    }
   };
 }
 
@@ -661,4 +679,5 @@ if (renderer) renderer.setAnimationLoop(frame);
 else { const loop = () => { frame(); requestAnimationFrame(loop); }; requestAnimationFrame(loop); }
 setInterval(refreshReadouts, 1000);
 setInterval(ping, 2000);
+setInterval(() => ack(true), 100);
 setInterval(sendDrive, 50); // the held command, 20 times a second: the server's dead-man stops the vehicle without it
