@@ -117,6 +117,7 @@ class ConsoleEngine:
         self._latest: dict[str, Frame] = {}
         self._fresh: set[str] = set()
         self._scan: Scan | None = None
+        self._scan_given: Scan | None = None
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -273,7 +274,9 @@ class ConsoleEngine:
                 self._view_due = False
                 self._view_busy = True
                 frames = dict(self._latest)
-                scan = self._scan
+                # each scan goes to the producer once; None: it keeps using the last (its per-scan work is done)
+                scan = self._scan if self._scan is not self._scan_given else None
+                self._scan_given = self._scan
             wait = self.view_period_s - (time.monotonic() - self._last_view)
             if wait > 0 and not self.lossless:
                 time.sleep(wait)

@@ -1,7 +1,8 @@
 """What the console shows beyond the raw cameras: views computed from the latest frames and scan.
 
 A producer has ``streams`` (name -> (width, height)), ``augmentations`` (toggle name -> enabled), ``novel_views``
-(names whose pose the page may drag), and ``process(frames, scan) -> (images by stream name, stage timings ms)``.
+(names whose pose the page may drag), and ``process(frames, scan) -> (images by stream name, stage timings ms)``;
+each scan is given once, ``scan`` None meaning the last one again (its per-scan work is already done).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ class LidarOverlayProducer:
         self.streams = {"lidar_view": (cam.width, cam.height)} if self.lidar else {}
         self.augmentations = {"lidar_points": True} if self.lidar else {}
         self.novel_views: dict[str, dict] = {}
+        self._scan: Scan | None = None
 
     def set_augmentation(self, name: str, enabled: bool) -> None:
         self.augmentations[name] = enabled
@@ -46,6 +48,9 @@ class LidarOverlayProducer:
         t0 = time.perf_counter()
         image = frame.image
         rig = frame.rig or self.rig  # a frame with its own calibration (KITTI object frames) is drawn with it
+        if scan is not None:
+            self._scan = scan
+        scan = self._scan  # each scan is given once (None: the last one again)
         if scan is not None and self.augmentations["lidar_points"]:
             uv, depth = project_scan(
                 rig.camera(self.camera), rig.lidars[self.lidar].rig_from_lidar, scan.points
