@@ -38,12 +38,18 @@ def console(
     out: Path = typer.Option(Path("out/console"), "--out", "-o", help="Headless: output folder."),
 ) -> None:
     """The operator console: camera views, lidar and derived views live in a browser, with timing and drops."""
+    from teleview.cli.sources_cmd import _fail, _open
     from teleview.console.run import run_headless, serve
-    from teleview.sources import open_source
 
-    src = open_source(source, realtime=not headless)
+    src = _open(source, None, realtime=not headless)
     if headless:
         snap = run_headless(src, out, frames)
+        if not sum(snap["images_written"].values()):
+            _fail(
+                f"{source}: no frame came through the console's pipeline"
+                + (f" ({snap['error']})" if snap.get("error") else "")
+                + f"; `teleview info {source}` shows what the source delivers"
+            )
         typer.echo(
             f"wrote {sum(snap['images_written'].values())} view images and {out / 'timing.json'} "
             f"({snap['wall_s']:.1f} s)"
