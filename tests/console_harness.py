@@ -142,3 +142,88 @@ def assert_every_stream_advances(page, streams, within_s: float = 20.0) -> None:
         unchanged = {s for s in unchanged if canvas_digest(page, s) == digests[s]}
         time.sleep(0.5)
     assert not unchanged, f"pictures did not change: {unchanged}"
+
+
+# -- watching a live page over a window of time (tests/test_console_live.py) ------------------------------------
+def page_streams(page) -> list[str]:
+    """The page's streams, in tile order."""
+    return page.evaluate("window.teleview.state.streams.map(s => s.info.name)")
+
+
+def page_now_ms(page) -> float:
+    """The page's wall clock (ms since the epoch), the clock ``window.teleview.drain()`` stamps frames with."""
+    return page.evaluate("performance.timeOrigin + performance.now()")
+
+
+class PageWatch:
+    """What a page presented over a window: ``frames[stream]`` the (wall ms, capture-to-glass latency ms) of every
+    frame it presented, ``start_ms``/``end_ms`` the window on the page's clock, and what was seen at each poll:
+    ``stale_seen`` (streams whose tile was marked stale), ``flows`` (``window.teleview.flow()``), ``banner_seen``
+    (the #degraded banner visible), ``first``/``last`` (``window.teleview.summary()``)."""
+
+    def __init__(self, streams):
+        self.frames: dict[str, list[tuple[float, float]]] = {s: [] for s in streams}
+        self.stale_seen: set[str] = set()
+        self.flows: list[dict] = []
+        self.banner_seen = False
+        self.start_ms = self.end_ms = 0.0
+        self.first: dict = {}
+        self.last: dict = {}
+
+    def largest_gap_s(self, stream: str) -> float:
+        """The longest time in the window without a new frame of ``stream`` (from the window's start, between
+        frames, to its end): the whole window for a stream that presented nothing."""
+        times = [self.start_ms] + sorted(t for t, _ in self.frames[stream]) + [self.end_ms]
+        return max(b - a for a, b in zip(times, times[1:], strict=False)) / 1e3
+
+    def stalled(self, max_gap_s: float) -> dict[str, float]:
+        """Streams that went longer than ``max_gap_s`` without a new frame: stream -> its largest gap (s)."""
+        gaps = {s: self.largest_gap_s(s) for s in self.frames}
+        return {s: round(g, 2) for s, g in gaps.items() if g > max_gap_s}
+
+    def degraded_seen(self) -> bool:
+        return any(f and f.get("degraded") for f in self.flows)
+
+    def skipped_in_window(self) -> int:
+        """Frames skipped while watching: by the server for this page (flow) and by the page itself (summary)."""
+        server = [f["skipped"] + f.get("dropped", 0) for f in self.flows if f]
+        page = sum(v["skipped"] for v in self.last.values()) - sum(v["skipped"] for v in self.first.values())
+        return (max(server) - min(server) if server else 0) + page
+
+
+def watch_page(page, seconds: float, poll_s: float = 0.5) -> PageWatch:
+    """Watch ``page`` for ``seconds``: every frame presented in that time (frames presented before are drained
+    and dropped), and the page's stale marks, flow state and degraded banner at every poll (one evaluate a poll,
+    so that a throttled page is not slowed further by being watched)."""
+    poll = """() => ({now: performance.timeOrigin + performance.now(), frames: window.teleview.drain(),
+        summary: window.teleview.summary(), flow: window.teleview.flow(),
+        banner: (() => { const el = document.getElementById("degraded");
+                         return !!el && !el.hidden && el.getClientRects().length > 0; })()})"""
+    first = page.evaluate(poll)
+    w = PageWatch(first["summary"])
+    w.start_ms, w.first = first["now"], first["summary"]
+    deadline = time.monotonic() + seconds
+    while True:
+        time.sleep(poll_s)
+        p = page.evaluate(poll)
+        for s, log in p["frames"].items():
+            w.frames.setdefault(s, []).extend((t, lat) for t, lat in log)
+        w.last, w.end_ms = p["summary"], p["now"]
+        w.stale_seen |= {s for s, v in w.last.items() if v["stale"]}
+        w.flows.append(p["flow"])
+        w.banner_seen |= p["banner"]
+        if time.monotonic() >= deadline:
+            return w
+
+
+def latency_trend(samples) -> tuple[float, float]:
+    """(median latency ms, least-squares slope of latency over wall time in ms per s) of (wall ms, latency ms)
+    samples."""
+    import numpy as np
+
+    a = np.asarray(samples, float)
+    if len(a) < 3:
+        raise AssertionError(f"too few samples for a latency trend: {len(a)}")
+    t_s = (a[:, 0] - a[0, 0]) / 1e3
+    slope = np.polyfit(t_s, a[:, 1], 1)[0]
+    return float(np.median(a[:, 1])), float(slope)

@@ -1,0 +1,215 @@
+"""The live console page over time, in Debian's Chromium: every tile keeps updating, latency does not grow, and a
+page too slow to take every frame stays bounded in latency because the server skips frames for it and says so.
+
+The sim rig at 320 x 180 keeps these short on a two-core machine: cameras at 25 Hz, the derived views (augmented,
+novel_*, depth) at the harness's 10 Hz. Latency is the page's own capture-to-glass measure
+(``window.teleview.drain()``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+from console_harness import (
+    RunningConsole,
+    browser_page,
+    latency_trend,
+    page_streams,
+    wait_frames,
+    watch_page,
+)
+
+from teleview.console import server as console_server
+from teleview.console.producers import make_producer
+from teleview.sim import SimConfig, SimSource
+
+pytestmark = pytest.mark.slow
+
+#: a tile may go this long without a new frame and still count as updating: the views come at 10 Hz, so this is
+#: 15 frames missed in a row, and it is below the page's own 2 s stale mark
+MAX_GAP_S = 1.5
+#: the throttled page's CPU slowdown (CDP Emulation.setCPUThrottlingRate). On this two-core machine Chromium keeps
+#: up with the full streams at 6 most of the time (a few skips); at 30 it falls well behind (it presents ~5-10 of
+#: the cameras' 25 frames a second and the server skips ~9 chunks a second for it), yet with flow control its
+#: latency stays a few hundred ms. At 20-25 a page without any flow control sometimes still keeps up (so the
+#: control below would not be sure to fail); at 40 and more the page's own main thread is too slow for flow
+#: control to help (latency grows to a second and more with it too).
+THROTTLE = float(os.environ.get("TELEVIEW_TEST_THROTTLE", "30"))
+
+
+def _sim_source():
+    cfg = SimConfig(seed=0).with_camera_size(320, 180).with_lidar(columns=256)
+    return SimSource(cfg, realtime=True)
+
+
+def _open(page, console, warm_s: float = 1.0) -> list[str]:
+    """Load the console, wait until every stream presents frames, then ``warm_s`` more; the stream names."""
+    page.goto(console.url)
+    page.wait_for_selector(".tile canvas", timeout=30_000)
+    streams = page_streams(page)
+    for s in streams:
+        wait_frames(page, s, 2)
+    time.sleep(warm_s)
+    return streams
+
+
+def _derived(streams) -> set[str]:
+    return {s for s in streams if s in ("augmented", "depth") or s.startswith("novel_")}
+
+
+def _throttle(page, rate: float) -> None:
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Emulation.setCPUThrottlingRate", {"rate": rate})
+
+
+class StoppingProducer:
+    """The real producer, except that the streams in ``stopped`` get no more frames once named there (a view
+    stage that silently stops producing one output)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.stopped: set[str] = set()
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def process(self, frames, scan):
+        images, stage_ms = self.inner.process(frames, scan)
+        return {k: v for k, v in images.items() if k not in self.stopped}, stage_ms
+
+
+# -- 1. every tile keeps updating ----------------------------------------------------------------------------------
+def test_every_tile_of_the_live_page_keeps_updating():
+    with RunningConsole(_sim_source()) as c, browser_page() as page:
+        streams = _open(page, c)
+        derived = _derived(streams)
+        assert {"cam_a", "cam_b", "augmented", "depth"} <= set(streams), streams
+        assert any(s.startswith("novel_") for s in streams), streams
+        w = watch_page(page, 8.0)
+        assert all(w.frames[s] for s in streams), {s: len(w.frames[s]) for s in streams}
+        assert w.stalled(MAX_GAP_S) == {}, {s: w.largest_gap_s(s) for s in streams}
+        assert not w.stale_seen, w.last
+        assert not any(v["stale"] for v in w.last.values()), w.last
+        # and at about their rates: cameras 25 Hz, views 10 Hz (half of that is a generous floor)
+        for s in streams:
+            floor = 4.0 if s in derived else 10.0
+            assert len(w.frames[s]) / 8.0 > floor, (s, len(w.frames[s]))
+
+
+def test_the_check_flags_exactly_the_tile_that_stops_and_the_page_marks_it_stale():
+    """The control for the test above: one view stops (its producer no longer returns it); the same check names
+    that stream and no other, and the page marks that tile, and only it, stale."""
+    source = _sim_source()
+    producer = StoppingProducer(make_producer(source.rig))
+    with RunningConsole(source, producer=producer) as c, browser_page() as page:
+        streams = _open(page, c)
+        victim = next(s for s in streams if s.startswith("novel_"))
+        producer.stopped.add(victim)
+        w = watch_page(page, 8.0)
+        assert set(w.stalled(MAX_GAP_S)) == {victim}, {s: w.largest_gap_s(s) for s in streams}
+        assert w.largest_gap_s(victim) > 6.0
+        assert w.stale_seen == {victim}, w.last
+        assert page.locator(f'.tile.stale[data-stream="{victim}"]').count() == 1
+        assert page.locator(".tile.stale").count() == 1
+
+
+# -- 2. latency does not grow on a healthy page -------------------------------------------------------------------
+#: Healthy numbers on this two-core machine: cameras ~12-15 ms, views ~135-140 ms (the view pipeline and its encoder
+#: take ~100 ms of that), steady. The median bounds are ~10x and ~3.5x those: generous for a loaded machine, yet a
+#: page that queued frames (a second of backlog at 25 Hz) is far past them.
+HEALTHY_MEDIAN_MS = {"camera": 150.0, "view": 500.0}
+#: A page that keeps up has stationary latency: the slope over 10 s is noise, about 1 ms/s for the views (~100
+#: samples, spread ~20 ms) and less for the cameras. A page that falls behind by one frame a second grows by a frame
+#: period a second, 40 ms/s at 25 Hz and 100 ms/s at 10 Hz; 5 ms/s is well above the noise, far below that.
+HEALTHY_SLOPE_MS_S = 5.0
+
+
+def test_latency_does_not_grow_on_a_healthy_page():
+    with RunningConsole(_sim_source()) as c, browser_page() as page:
+        streams = _open(page, c, warm_s=2.0)
+        derived = _derived(streams)
+        w = watch_page(page, 10.0)
+        trends = {s: latency_trend(w.frames[s]) for s in streams}
+        shown = {s: (round(m), round(k, 2)) for s, (m, k) in trends.items()}
+        print("median ms, slope ms/s:", shown)
+        for s, (median, slope) in trends.items():
+            assert median < HEALTHY_MEDIAN_MS["view" if s in derived else "camera"], shown
+            assert abs(slope) < HEALTHY_SLOPE_MS_S, shown
+
+
+# -- 3. a throttled page: flow control keeps its latency bounded and tells it that it is degraded -----------------
+#: Measured on this two-core machine at THROTTLE 30 with flow control: medians ~150-350 ms (cameras) and ~230-450 ms
+#: (views), up to ~500 ms while other processes loaded it to a load average of 5-7. Without flow control (the
+#: control below) the cameras' medians were 3.4-5.3 s over the same window. 1 s sits between, clear of both.
+THROTTLED_MEDIAN_MS = 1000.0
+#: Noisier than a healthy page (skips to key frames come in bursts): slopes of -35 to +28 ms/s were measured with
+#: flow control. A page that queues what it cannot present grows by the share of each second's frames it cannot
+#: show, hundreds of ms per s (the control measured 250-880 ms/s); 50 ms/s is 500 ms over the window.
+THROTTLED_SLOPE_MS_S = 50.0
+#: The page skips on its own too: a stream whose decoder has more than 4 chunks queued waits for its next key frame
+#: (static/app.js onChunk). Making decodeQueueSize read 0 turns that off, so that only the server's flow control is
+#: left to keep the page's latency bounded.
+NO_PAGE_SKIP = "Object.defineProperty(VideoDecoder.prototype, 'decodeQueueSize', { get() { return 0; } });"
+
+
+def _watch_throttled(page, console, page_skip: bool):
+    """Open the console, throttle the page, let it settle 3 s, watch it 10 s; (streams, watch, trends, rates,
+    trends rounded for messages)."""
+    if not page_skip:
+        page.add_init_script(NO_PAGE_SKIP)
+    streams = _open(page, console)
+    _throttle(page, THROTTLE)
+    time.sleep(3.0)
+    w = watch_page(page, 10.0)
+    trends = {s: latency_trend(w.frames[s]) for s in streams}
+    rates = {s: round(len(w.frames[s]) / 10.0, 1) for s in streams}
+    shown = {s: (round(m), round(k, 1)) for s, (m, k) in trends.items()}
+    print(
+        "median ms, slope ms/s:",
+        shown,
+        "fps:",
+        rates,
+        "skipped:",
+        w.skipped_in_window(),
+        "flow:",
+        w.flows[-1],
+    )
+    return streams, w, trends, rates, shown
+
+
+@pytest.mark.parametrize("page_skip", [True, False], ids=["as_served", "server_flow_control_only"])
+def test_a_throttled_page_stays_bounded_in_latency_and_is_told_it_is_degraded(page_skip):
+    with RunningConsole(_sim_source()) as c, browser_page() as page:
+        streams, w, trends, rates, shown = _watch_throttled(page, c, page_skip)
+        # it really cannot keep up: frames are skipped while we watch, and the cameras are not shown at 25 Hz
+        assert w.skipped_in_window() > 10, (w.flows[-1], w.last)
+        assert rates["cam_a"] < 20, rates
+        # ... and it is told so, on the page
+        assert w.degraded_seen(), w.flows
+        assert w.banner_seen
+        # yet every tile still updates, with bounded latency that does not grow
+        assert all(w.frames[s] for s in streams), rates
+        for median, slope in trends.values():
+            assert median < THROTTLED_MEDIAN_MS, shown
+            assert slope < THROTTLED_SLOPE_MS_S, shown
+
+
+def test_without_flow_control_a_throttled_page_falls_ever_further_behind(monkeypatch):
+    """The control for the test above (its server_flow_control_only case): the same throttled page, the server's
+    flow control off (the server runs in a thread of this process and reads these at each chunk: no backlog is
+    ever too old or too large, and its per-page queue is unbounded, so nothing is skipped or dropped). The page is
+    never told it is degraded, and its latency climbs past both of the bounds above."""
+    monkeypatch.setattr(console_server, "BACKLOG_S", 1e9)
+    monkeypatch.setattr(console_server, "KEY_BACKLOG_S", 1e9)
+    monkeypatch.setattr(console_server, "BACKLOG_BYTES", 1 << 62)
+    monkeypatch.setattr(console_server, "CLIENT_QUEUE", 0)
+    with RunningConsole(_sim_source()) as c, browser_page() as page:
+        _, w, trends, _, shown = _watch_throttled(page, c, page_skip=False)
+        flows = [f for f in w.flows if f]
+        assert flows and all(f["skipped"] == 0 and f["dropped"] == 0 for f in flows), flows[-1:]
+        assert not w.degraded_seen() and not w.banner_seen
+        for s in ("cam_a", "cam_b"):
+            median, slope = trends[s]
+            assert median > THROTTLED_MEDIAN_MS and slope > THROTTLED_SLOPE_MS_S, shown
