@@ -8,7 +8,6 @@ novel_*, depth) at the harness's 10 Hz. Latency is the page's own capture-to-gla
 
 from __future__ import annotations
 
-import os
 import time
 
 import pytest
@@ -30,13 +29,17 @@ pytestmark = pytest.mark.slow
 #: a tile may go this long without a new frame and still count as updating: the views come at 10 Hz, so this is
 #: 15 frames missed in a row, and it is below the page's own 2 s stale mark
 MAX_GAP_S = 1.5
-#: the throttled page's CPU slowdown (CDP Emulation.setCPUThrottlingRate). On this two-core machine Chromium keeps
-#: up with the full streams at 6 most of the time (a few skips); at 30 it falls well behind (it presents ~5-10 of
-#: the cameras' 25 frames a second and the server skips ~9 chunks a second for it), yet with flow control its
-#: latency stays a few hundred ms. At 20-25 a page without any flow control sometimes still keeps up (so the
-#: control below would not be sure to fail); at 40 and more the page's own main thread is too slow for flow
-#: control to help (latency grows to a second and more with it too).
-THROTTLE = float(os.environ.get("TELEVIEW_TEST_THROTTLE", "30"))
+#: the throttled page's CPU slowdown (CDP Emulation.setCPUThrottlingRate), raised step by step until the server
+#: skips frames for it (the page is behind). Unloaded, this two-core machine's Chromium keeps up with the full
+#: streams at 6-12 most of the time (a few skips); at 20-30 it falls well behind (it presents ~5-10 of the cameras'
+#: 25 frames a second, the server skips 5-10 chunks a second for it), yet with flow control its latency stays a few
+#: hundred ms. With another process taking a core, 12-15 is as much as 30 unloaded and 20-30 is too much: the page's
+#: main thread then cannot even present what it takes (latency over a second). So the rate is the lowest that makes
+#: this page fall behind on this machine now.
+THROTTLE_STEPS = (12.0, 20.0, 30.0)
+#: the control's rate: at 20-25 a page without any flow control sometimes still keeps up, at 30 it never did
+#: (more load only makes it worse, so the control does not depend on the machine being quiet)
+CONTROL_THROTTLE = 30.0
 
 
 def _sim_source():
@@ -59,9 +62,23 @@ def _derived(streams) -> set[str]:
     return {s for s in streams if s in ("augmented", "depth") or s.startswith("novel_")}
 
 
-def _throttle(page, rate: float) -> None:
+def _throttle(page, rates, settle_s: float = 1.0, measure_s: float = 2.0) -> float:
+    """Throttle the page's CPU at each of ``rates`` in turn until it is behind: after ``settle_s``, over
+    ``measure_s`` frames are skipped for it (by the server or by the page; 3 a second or more) and it presents
+    camera A at under 20 of its 25 frames a second. The rate it stopped at (the last when none did)."""
     cdp = page.context.new_cdp_session(page)
-    cdp.send("Emulation.setCPUThrottlingRate", {"rate": rate})
+    probe = """() => ({skips: (window.teleview.flow() || {skipped: 0}).skipped
+                        + Object.values(window.teleview.summary()).reduce((n, v) => n + v.skipped, 0),
+                       cam: window.teleview.drain().cam_a.length})"""
+    for rate in rates:
+        cdp.send("Emulation.setCPUThrottlingRate", {"rate": rate})
+        time.sleep(settle_s)
+        before = page.evaluate(probe)
+        time.sleep(measure_s)
+        after = page.evaluate(probe)
+        if after["skips"] - before["skips"] >= 3 * measure_s and after["cam"] < 20 * measure_s:
+            break
+    return rate
 
 
 class StoppingProducer:
@@ -140,9 +157,9 @@ def test_latency_does_not_grow_on_a_healthy_page():
 
 
 # -- 3. a throttled page: flow control keeps its latency bounded and tells it that it is degraded -----------------
-#: Measured on this two-core machine at THROTTLE 30 with flow control: medians ~150-350 ms (cameras) and ~230-450 ms
-#: (views), up to ~500 ms while other processes loaded it to a load average of 5-7. Without flow control (the
-#: control below) the cameras' medians were 3.4-5.3 s over the same window. 1 s sits between, clear of both.
+#: Measured on this two-core machine with flow control, throttled at 30 unloaded or 15 with a core taken: medians
+#: ~150-500 ms (cameras) and ~230-500 ms (views). Without flow control (the control below) the cameras' medians were
+#: 3.4-6.7 s over the same window. 1 s sits between, clear of both.
 THROTTLED_MEDIAN_MS = 1000.0
 #: Noisier than a healthy page (skips to key frames come in bursts): slopes of -35 to +28 ms/s were measured with
 #: flow control. A page that queues what it cannot present grows by the share of each second's frames it cannot
@@ -154,51 +171,45 @@ THROTTLED_SLOPE_MS_S = 50.0
 NO_PAGE_SKIP = "Object.defineProperty(VideoDecoder.prototype, 'decodeQueueSize', { get() { return 0; } });"
 
 
-def _watch_throttled(page, console, page_skip: bool):
-    """Open the console, throttle the page, let it settle 3 s, watch it 10 s; (streams, watch, trends, rates,
-    trends rounded for messages)."""
+def _watch_throttled(page, console, page_skip: bool, rates=THROTTLE_STEPS):
+    """Open the console, throttle the page (see THROTTLE_STEPS), let it settle 1 s, watch it 10 s; (streams,
+    watch, latency trends, frames a second, the trends rounded and the rate for messages)."""
     if not page_skip:
         page.add_init_script(NO_PAGE_SKIP)
     streams = _open(page, console)
-    _throttle(page, THROTTLE)
-    time.sleep(3.0)
+    throttle = _throttle(page, rates)
+    time.sleep(1.0)
     w = watch_page(page, 10.0)
     trends = {s: latency_trend(w.frames[s]) for s in streams}
-    rates = {s: round(len(w.frames[s]) / 10.0, 1) for s in streams}
+    fps = {s: round(len(w.frames[s]) / 10.0, 1) for s in streams}
     shown = {s: (round(m), round(k, 1)) for s, (m, k) in trends.items()}
+    shown["throttle"] = throttle
     print(
-        "median ms, slope ms/s:",
-        shown,
-        "fps:",
-        rates,
-        "skipped:",
-        w.skipped_in_window(),
-        "flow:",
-        w.flows[-1],
+        "median ms, slope ms/s:", shown, "fps:", fps, "skipped:", w.skipped_in_window(), "flow:", w.flows[-1]
     )
-    return streams, w, trends, rates, shown
+    return streams, w, trends, fps, shown
 
 
 @pytest.mark.parametrize("page_skip", [True, False], ids=["as_served", "server_flow_control_only"])
 def test_a_throttled_page_stays_bounded_in_latency_and_is_told_it_is_degraded(page_skip):
     with RunningConsole(_sim_source()) as c, browser_page() as page:
-        streams, w, trends, rates, shown = _watch_throttled(page, c, page_skip)
-        # it really cannot keep up: frames are skipped while we watch, and the cameras are not shown at 25 Hz
-        assert w.skipped_in_window() > 10, (w.flows[-1], w.last)
-        assert rates["cam_a"] < 20, rates
+        streams, w, trends, fps, shown = _watch_throttled(page, c, page_skip)
+        # it really cannot keep up: frames are skipped for it all along (2 a second or more; 30-100 in the 10 s were
+        # measured, a page that keeps up has none or a few at startup)
+        assert w.skipped_in_window() >= 20, (fps, w.flows[-1], w.last)
         # ... and it is told so, on the page
         assert w.degraded_seen(), w.flows
         assert w.banner_seen
         # yet every tile still updates, with bounded latency that does not grow
-        assert all(w.frames[s] for s in streams), rates
+        assert all(w.frames[s] for s in streams), fps
         for median, slope in trends.values():
             assert median < THROTTLED_MEDIAN_MS, shown
             assert slope < THROTTLED_SLOPE_MS_S, shown
 
 
 def test_without_flow_control_a_throttled_page_falls_ever_further_behind(monkeypatch):
-    """The control for the test above (its server_flow_control_only case): the same throttled page, the server's
-    flow control off (the server runs in a thread of this process and reads these at each chunk: no backlog is
+    """The control for the test above (its server_flow_control_only case): the page throttled at CONTROL_THROTTLE
+    (as much as the test above or more), the server's flow control off (the server runs in a thread of this process and reads these at each chunk: no backlog is
     ever too old or too large, and its per-page queue is unbounded, so nothing is skipped or dropped). The page is
     never told it is degraded, and its latency climbs past both of the bounds above."""
     monkeypatch.setattr(console_server, "BACKLOG_S", 1e9)
@@ -206,7 +217,7 @@ def test_without_flow_control_a_throttled_page_falls_ever_further_behind(monkeyp
     monkeypatch.setattr(console_server, "BACKLOG_BYTES", 1 << 62)
     monkeypatch.setattr(console_server, "CLIENT_QUEUE", 0)
     with RunningConsole(_sim_source()) as c, browser_page() as page:
-        _, w, trends, _, shown = _watch_throttled(page, c, page_skip=False)
+        _, w, trends, _, shown = _watch_throttled(page, c, page_skip=False, rates=[CONTROL_THROTTLE])
         flows = [f for f in w.flows if f]
         assert flows and all(f["skipped"] == 0 and f["dropped"] == 0 for f in flows), flows[-1:]
         assert not w.degraded_seen() and not w.banner_seen
