@@ -157,14 +157,16 @@ def test_latency_does_not_grow_on_a_healthy_page():
 
 
 # -- 3. a throttled page: flow control keeps its latency bounded and tells it that it is degraded -----------------
-#: Measured on this two-core machine with flow control, throttled at 30 unloaded or 15 with a core taken: medians
-#: ~150-500 ms (cameras) and ~230-500 ms (views). Without flow control (the control below) the cameras' medians were
-#: 3.4-6.7 s over the same window. 1 s sits between, clear of both.
+#: Measured on this two-core machine with flow control, throttled at 20-30 when quiet or 12-20 when loaded (other
+#: processes at a load average up to 16, or one more process taking a core): medians ~60-500 ms (cameras) and
+#: ~180-670 ms (views). Without flow control (the control below) the cameras' medians were 2.7-12 s over the same
+#: window. 1 s sits between, clear of both.
 THROTTLED_MEDIAN_MS = 1000.0
-#: Noisier than a healthy page (skips to key frames come in bursts): slopes of -35 to +28 ms/s were measured with
-#: flow control. A page that queues what it cannot present grows by the share of each second's frames it cannot
-#: show, hundreds of ms per s (the control measured 250-880 ms/s); 50 ms/s is 500 ms over the window.
-THROTTLED_SLOPE_MS_S = 50.0
+#: Noisier than a healthy page (skips to key frames come in bursts, and the throttle's onset settles): slopes of
+#: -90 to +37 ms/s were measured with flow control. A page that queues what it cannot present grows by the share of
+#: each second's frames it cannot show, hundreds of ms per s: the control's cameras grew 320-1000 ms/s. 100 ms/s sits
+#: between (a steady page creeping at that rate would pass the median bound within the window anyway).
+THROTTLED_SLOPE_MS_S = 100.0
 #: The page skips on its own too: a stream whose decoder has more than 4 chunks queued waits for its next key frame
 #: (static/app.js onChunk). Making decodeQueueSize read 0 turns that off, so that only the server's flow control is
 #: left to keep the page's latency bounded.
