@@ -13,9 +13,11 @@ const HEADER_BYTES = 24;
 // (a chunk cannot arrive before it was sent).
 const SAME_HOST = /^(127\.|localhost$|\[::1\]$|::1$)/.test(location.hostname);
 const state = { streams: [], byName: {}, clockOffsetMs: 0, minOffsetMs: -Infinity, bestRtt: Infinity, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null,
-                rxBytes: 0, lastAckMs: 0, flow: null, tier: 0 };
+                rxBytes: 0, takenBytes: 0, lastAckMs: 0, flow: null, tier: 0 };
 // Flow control: the page tells the server how many binary bytes it has taken, at most every ACK_MS; a page that
 // falls behind (slow link, busy browser) then gets only what it can take, each stream skipping to its next key frame.
+// A chunk counts as taken once it is decoded and drawn (or left out), not when it arrives: a busy page's decode
+// queue is backlog too. rxBytes: arrived; takenBytes: what the acks report.
 const ACK_MS = 40;
 // A tile with no new frame for this long is marked stale.
 const STALE_MS = 2000;
@@ -48,7 +50,7 @@ function makeTile(info, index) {
   tile.fit = fit;
   const s = { info, index, tile, canvas, ctx: canvas.getContext("2d", { alpha: false }), meta: title.querySelector(".meta"),
               decoder: null, haveKey: false, frames: 0, presented: [], latencies: [], arrivals: [], toMeasure: null, errors: 0,
-              log: [], skipped: 0, lastShownMs: performance.now() };
+              log: [], skipped: 0, lastShownMs: performance.now(), pending: [] };
   if (!state.unsupported) s.decoder = makeDecoder(s);
   if (tile.classList.contains("novel")) attachDrag(s);
   return s;
@@ -62,17 +64,28 @@ function makeDecoder(s) {
       s.ctx.drawImage(frame, 0, 0, s.canvas.width, s.canvas.height);
       s.toMeasure = frame.timestamp / 1000; // capture time, ms since the epoch
       frame.close();
+      taken(s, dec.decodeQueueSize === 0 ? s.pending.length : 1);
     },
-    error: (e) => { s.errors++; s.haveKey = false; s.decoder = null; console.warn(s.info.name, e); },
+    error: (e) => { s.errors++; s.haveKey = false; s.decoder = null; taken(s, s.pending.length); console.warn(s.info.name, e); },
   });
   dec.configure({ codec: state.codec, optimizeForLatency: true });
   return dec;
 }
 
+// n chunks of stream s handed to its decoder are done (drawn, or lost with a failed decoder)
+function taken(s, n) {
+  for (let i = 0; i < n && s.pending.length; i++) state.takenBytes += s.pending.shift();
+}
+
 function onChunk(buf) {
   const dv = new DataView(buf);
   const s = state.streams[dv.getUint8(0)];
-  if (!s) return;
+  if (!s) { state.takenBytes += buf.byteLength; return; }
+  if (!decodeChunk(s, dv, buf)) state.takenBytes += buf.byteLength; // left out: taken at once
+}
+
+// true when the chunk went to the decoder (its bytes count as taken once it is drawn)
+function decodeChunk(s, dv, buf) {
   const key = (dv.getUint8(1) & 1) === 1;
   const captureUs = Number(dv.getBigInt64(8, true) / 1000n);
   if (!SAME_HOST) {
@@ -82,15 +95,18 @@ function onChunk(buf) {
   }
   s.arrivals.push(nowServerMs() - captureUs / 1000);
   if (s.arrivals.length > 100) s.arrivals.shift();
-  if (!key && !s.haveKey) return;
+  if (!key && !s.haveKey) return false;
   if (!s.decoder) {
-    if (state.unsupported) return;
+    if (state.unsupported) return false;
+    taken(s, s.pending.length); // chunks of a closed decoder are done
     s.decoder = makeDecoder(s);
   }
   if (key) s.haveKey = true;
-  if (s.decoder.state !== "configured") return;
-  if (s.decoder.decodeQueueSize > 4 && !key) { s.haveKey = false; s.skipped++; return; } // behind: skip to the next key frame
+  if (s.decoder.state !== "configured") return false;
+  if (s.decoder.decodeQueueSize > 4 && !key) { s.haveKey = false; s.skipped++; return false; } // behind: skip to the next key frame
+  s.pending.push(buf.byteLength);
   s.decoder.decode(new EncodedVideoChunk({ type: key ? "key" : "delta", timestamp: captureUs, data: new Uint8Array(buf, HEADER_BYTES) }));
+  return true;
 }
 
 function animate() {
@@ -167,7 +183,8 @@ function ack(force) {
   const t = performance.now();
   if (!force && t - state.lastAckMs < ACK_MS) return;
   state.lastAckMs = t;
-  send({ type: "ack", bytes: state.rxBytes });
+  for (const s of state.streams) if (!s.decoder || s.decoder.decodeQueueSize === 0) taken(s, s.pending.length);
+  send({ type: "ack", bytes: state.takenBytes });
 }
 
 function buildControls(hello) {
@@ -214,7 +231,7 @@ async function checkCodec(codec) {
   state.unsupported = `this browser cannot decode ${codec} (H.264) with WebCodecs` + (firefox
     ? ": Firefox on Linux needs the system's FFmpeg (Debian: apt install libavcodec59) and media.ffmpeg.enabled in about:config"
     : ": use current Chromium or Firefox");
-  for (const s of state.streams) { if (s.decoder && s.decoder.state !== "closed") s.decoder.close(); s.decoder = null; }
+  for (const s of state.streams) { if (s.decoder && s.decoder.state !== "closed") s.decoder.close(); s.decoder = null; taken(s, s.pending.length); }
   $("status").textContent = state.unsupported;
   $("status").className = "status down";
   console.warn(state.unsupported);
@@ -235,7 +252,8 @@ function connect() {
   state.ws = ws;
   ws.onopen = () => { if (state.unsupported) return; $("status").textContent = "live"; $("status").className = "status live"; ping(); };
   ws.onclose = () => { if (!state.unsupported) $("status").textContent = "disconnected: retrying"; $("status").className = "status down"; setTimeout(connect, 1000); };
-  state.rxBytes = 0;
+  state.rxBytes = 0; state.takenBytes = 0;
+  for (const s of state.streams) s.pending = [];
   ws.onmessage = (ev) => {
     if (typeof ev.data !== "string") { state.rxBytes += ev.data.byteLength; onChunk(ev.data); ack(false); return; }
     const msg = JSON.parse(ev.data);
@@ -250,6 +268,7 @@ function connect() {
       state.tier = msg.tier;
       for (const s of state.streams) {
         if (s.decoder && s.decoder.state !== "closed") s.decoder.close();
+        taken(s, s.pending.length);
         s.decoder = null; s.haveKey = false;
       }
     } else if (msg.type === "stream") {  // a stream changed size: new canvas size, a new decoder at its next key frame
@@ -258,6 +277,7 @@ function connect() {
         s.info = { ...s.info, ...msg };
         s.tile.fit();
         if (s.decoder && s.decoder.state !== "closed") s.decoder.close();
+        taken(s, s.pending.length);
         s.decoder = null; s.haveKey = false;
       }
     } else if (msg.type === "stats") {
