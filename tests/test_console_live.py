@@ -216,6 +216,8 @@ def test_without_flow_control_a_throttled_page_falls_ever_further_behind(monkeyp
     never told it is degraded, and its latency climbs past both of the bounds above."""
     monkeypatch.setattr(console_server, "BACKLOG_S", 1e9)
     monkeypatch.setattr(console_server, "KEY_BACKLOG_S", 1e9)
+    monkeypatch.setattr(console_server.ConsoleServer, "backlog_s", 1e9)
+    monkeypatch.setattr(console_server.ConsoleServer, "key_backlog_s", 1e9)
     monkeypatch.setattr(console_server, "BACKLOG_BYTES", 1 << 62)
     monkeypatch.setattr(console_server, "CLIENT_QUEUE", 0)
     with RunningConsole(_sim_source()) as c, browser_page() as page:

@@ -65,6 +65,10 @@ class ImmersiveServer(ConsoleServer):
     are laid out for the stereo stream's own size."""
 
     low_tier_allowed = False
+    # the page renders every display frame in WebGL (software GL without a GPU): its acks wait for that, so it
+    # skips only once its backlog is older than a few of its own display frames
+    backlog_s = 0.5
+    key_backlog_s = 1.0
 
     def __init__(
         self, engine: ConsoleEngine, task: RemoteTask, host="127.0.0.1", port=8090, token=None, session=None

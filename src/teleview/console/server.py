@@ -108,6 +108,9 @@ class ConsoleServer:
 
     #: a page that stays behind may be moved to the low tier (smaller streams at a low bitrate)
     low_tier_allowed = True
+    #: how old a page's unacknowledged backlog may grow before its streams skip, and before key frames wait (s)
+    backlog_s = BACKLOG_S
+    key_backlog_s = KEY_BACKLOG_S
 
     def __init__(
         self, engine: ConsoleEngine, host: str = "127.0.0.1", port: int = 8080, token: str | None = None
@@ -227,7 +230,7 @@ class ConsoleServer:
             return False
         client.acknowledge(ack)
         now = time.monotonic()
-        if client.waiting_key and client.backlog_s(now) < BACKLOG_S:
+        if client.waiting_key and client.backlog_s(now) < self.backlog_s:
             for stream in list(client.waiting_key):
                 if now - client.key_asked.get(stream, -1e9) > KEY_REQUEST_INTERVAL_S:
                     client.key_asked[stream] = now
@@ -319,7 +322,7 @@ class ConsoleServer:
                 )
             backlog = client.backlog_s(now)
             unacked = client.sent_bytes - client.acked_bytes
-            behind = client.acks > 0 and (backlog > BACKLOG_S or unacked > BACKLOG_BYTES)
+            behind = client.acks > 0 and (backlog > self.backlog_s or unacked > BACKLOG_BYTES)
             if client.acks:
                 if not behind:
                     client.behind_since = None
@@ -336,7 +339,7 @@ class ConsoleServer:
             if stream in client.waiting_key:
                 if not chunk.key:
                     continue
-                if behind and (backlog > KEY_BACKLOG_S or unacked > BACKLOG_BYTES):
+                if behind and (backlog > self.key_backlog_s or unacked > BACKLOG_BYTES):
                     client.skipped += 1  # even a key frame waits until the page has caught up
                     client.last_skip = now
                     continue
