@@ -180,8 +180,14 @@ def _watch_throttled(page, console, page_skip: bool, rates=THROTTLE_STEPS):
         page.add_init_script(NO_PAGE_SKIP)
     streams = _open(page, console)
     throttle = _throttle(page, rates)
-    time.sleep(1.0)
-    w = watch_page(page, 10.0)
+    while True:
+        time.sleep(1.0)
+        w = watch_page(page, 10.0)
+        higher = [r for r in rates if r > throttle]
+        if w.skipped_in_window() >= 20 or not higher:
+            break
+        # behind only at the throttle's onset, it caught up over the window: throttle harder and watch again
+        throttle = _throttle(page, higher)
     trends = {s: latency_trend(w.frames[s]) for s in streams}
     fps = {s: round(len(w.frames[s]) / 10.0, 1) for s in streams}
     shown = {s: (round(m), round(k, 1)) for s, (m, k) in trends.items()}
