@@ -1,4 +1,4 @@
-"""Configuration of the simulated mine drift: frozen dataclasses, defaults as issue 2 describes them.
+"""Configuration of the simulated mine drift: frozen dataclasses, with the defaults of the reference drift.
 
 Frames and units: the rig frame is the sim's world (x along the drift, y left, z up, floor at z = 0); lengths in
 metres, angles in degrees where the name says ``_deg``, times in integer nanoseconds (``_ns``) or seconds (``_s``).

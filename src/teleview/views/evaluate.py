@@ -1,4 +1,4 @@
-"""The measurements issue 3 asks for, as functions that return plain dicts (``teleview eval views``,
+"""The view-generation measurements, as functions that return plain dicts (``teleview eval views``,
 ``benchmarks/bench_pipeline.py``).
 
 - depth completion, guided vs IP-Basic, side by side: the Middlebury motorcycle (scikit-image; sparse input every
