@@ -332,20 +332,20 @@ class ConsoleEngine:
             return False
         enc = self._encoders.get(name)
         if enc is None:
-            fps = self.rig.cameras[name].rate_hz if name in self.rig.cameras else self._view_fps()
-            enc = self._encoders[name] = H264Encoder(
-                st.width,
-                st.height,
-                fps=fps,
-                bitrate_kbit_s=self.bitrate_kbit_s,
-                key_interval=max(1, round(fps)),
-            )
+            enc = self._encoders[name] = self._new_encoder(name, st.width, st.height, self.bitrate_kbit_s)
         t0 = time.perf_counter()
         enc.push(img, self.capture_wall_ns(capture_ns))
         st.encode_ms.append((time.perf_counter() - t0) * 1e3)
         if wait:
             self._collect(name)
         return True
+
+    def _new_encoder(self, name: str, width: int, height: int, bitrate_kbit_s: int) -> H264Encoder:
+        """An encoder for stream ``name`` at its nominal rate, a key frame every second."""
+        fps = self.rig.cameras[name].rate_hz if name in self.rig.cameras else self._view_fps()
+        return H264Encoder(
+            width, height, fps=fps, bitrate_kbit_s=bitrate_kbit_s, key_interval=max(1, round(fps))
+        )
 
     def _encode_low(self, name: str, img: np.ndarray, capture_ns: int) -> None:
         """Encode ``img`` on the low tier (LOW_TIER_SCALE of its size, low bitrate) and send it."""
@@ -356,13 +356,8 @@ class ConsoleEngine:
         if enc is None or (enc.width, enc.height) != (lw, lh):
             if enc is not None:
                 enc.close()
-            fps = self.rig.cameras[name].rate_hz if name in self.rig.cameras else self._view_fps()
-            enc = self._low[name] = H264Encoder(
-                lw,
-                lh,
-                fps=fps,
-                bitrate_kbit_s=low_tier_bitrate_kbit_s(lw, lh, self.bitrate_kbit_s),
-                key_interval=max(1, round(fps)),
+            enc = self._low[name] = self._new_encoder(
+                name, lw, lh, low_tier_bitrate_kbit_s(lw, lh, self.bitrate_kbit_s)
             )
         small = cv2.resize(img, (lw, lh), interpolation=cv2.INTER_AREA)
         for chunk in enc.encode(small, self.capture_wall_ns(capture_ns)):

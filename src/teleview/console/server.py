@@ -48,6 +48,8 @@ KEY_REQUEST_INTERVAL_S = 0.5
 DOWNGRADE_S = 1.0
 #: a page that kept up on the low tier this long tries the full tier again (doubled after each failed try)
 UPGRADE_S = 15.0
+#: a page back on the full tier that falls behind again within this many seconds counts as a failed try
+TIER_PROBATION_S = 30.0
 
 __all__ = ["ConsoleServer"]
 
@@ -293,7 +295,12 @@ class ConsoleServer:
 
     def _set_tier(self, client: _Client, tier: int, now: float) -> None:
         """Move a page to ``tier``: it is told first, then gets each stream from that tier's next key frame."""
-        if client.tier == 0 and tier == 1 and client.tier_since > 0 and now - client.tier_since < 30.0:
+        if (
+            client.tier == 0
+            and tier == 1
+            and client.tier_since > 0
+            and now - client.tier_since < TIER_PROBATION_S
+        ):
             client.upgrade_fails += 1  # the full tier failed again soon after a try: wait longer next time
         client.tier, client.tier_since, client.behind_since = tier, now, None
         client.waiting_key = set(self.stream_names)
@@ -326,7 +333,11 @@ class ConsoleServer:
             if client.acks:
                 if not behind:
                     client.behind_since = None
-                    if client.tier == 0 and client.upgrade_fails and now - client.tier_since > 30.0:
+                    if (
+                        client.tier == 0
+                        and client.upgrade_fails
+                        and now - client.tier_since > TIER_PROBATION_S
+                    ):
                         client.upgrade_fails = 0
                     if client.tier == 1 and now - client.tier_since > UPGRADE_S * 2**client.upgrade_fails:
                         self._set_tier(client, 0, now)

@@ -13,11 +13,11 @@ const HEADER_BYTES = 24;
 // (a chunk cannot arrive before it was sent).
 const SAME_HOST = /^(127\.|localhost$|\[::1\]$|::1$)/.test(location.hostname);
 const state = { streams: [], byName: {}, clockOffsetMs: 0, minOffsetMs: -Infinity, bestRtt: Infinity, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null,
-                rxBytes: 0, takenBytes: 0, lastAckMs: 0, flow: null, tier: 0 };
+                takenBytes: 0, lastAckMs: 0, flow: null, tier: 0 };
 // Flow control: the page tells the server how many binary bytes it has taken, at most every ACK_MS; a page that
 // falls behind (slow link, busy browser) then gets only what it can take, each stream skipping to its next key frame.
 // A chunk counts as taken once it is decoded and drawn (or left out), not when it arrives: a busy page's decode
-// queue is backlog too. rxBytes: arrived; takenBytes: what the acks report.
+// queue is backlog too (takenBytes: what the acks report).
 const ACK_MS = 40;
 // A tile with no new frame for this long is marked stale.
 const STALE_MS = 2000;
@@ -252,10 +252,10 @@ function connect() {
   state.ws = ws;
   ws.onopen = () => { if (state.unsupported) return; $("status").textContent = "live"; $("status").className = "status live"; ping(); };
   ws.onclose = () => { if (!state.unsupported) $("status").textContent = "disconnected: retrying"; $("status").className = "status down"; setTimeout(connect, 1000); };
-  state.rxBytes = 0; state.takenBytes = 0;
+  state.takenBytes = 0;
   for (const s of state.streams) s.pending = [];
   ws.onmessage = (ev) => {
-    if (typeof ev.data !== "string") { state.rxBytes += ev.data.byteLength; onChunk(ev.data); ack(false); return; }
+    if (typeof ev.data !== "string") { onChunk(ev.data); ack(false); return; }
     const msg = JSON.parse(ev.data);
     if (msg.type === "hello") {
       state.hello = msg; state.codec = msg.codec;
