@@ -8,6 +8,8 @@ from pathlib import Path
 
 import typer
 
+from teleview.cli.errors import fail
+
 calib_app = typer.Typer(
     name="calib",
     help="Calibration (thesis Paper I): target-based calibration of one camera or a rig in one bundle adjustment "
@@ -19,11 +21,6 @@ calib_app = typer.Typer(
 
 def register(app: typer.Typer) -> None:
     app.add_typer(calib_app, name="calib")
-
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(1)
 
 
 @calib_app.command("target")
@@ -61,11 +58,11 @@ def target(
     console = Console(width=max(Console().width, 150))
     missing = [str(p) for p in images if not p.is_file()]
     if missing:
-        _fail(f"image file(s) not found: {', '.join(missing[:5])}")
+        fail(f"image file(s) not found: {', '.join(missing[:5])}")
     try:
         b = load_board(board)
     except BoardError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     t0 = time.perf_counter()
     det = detect_images(images, b, progress=True)
     for path, why in det.skipped:
@@ -74,7 +71,7 @@ def target(
         views, sizes = views_from_detections(det.detections, name_pattern)
         cal = calibrate_rig(views, sizes, model=model, reject_outliers=not no_outliers)
     except (CalibrationError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     elapsed = time.perf_counter() - t0
     table = Table(title=f"{len(det.detections)} images used, {len(det.skipped)} skipped, {elapsed:.1f} s")
     for col in ("camera", "RMS px", "fx", "fy", "cx", "cy", "distortion"):
@@ -155,10 +152,10 @@ def assess(
     from teleview.calibration.simulate import DollyConfig, simulate_dolly
 
     if noise_px < 0:
-        _fail(f"--noise-px must be >= 0, got {noise_px}")
+        fail(f"--noise-px must be >= 0, got {noise_px}")
     console = Console()
     if (rig_path is None) != (grid_path is None):
-        _fail("--rig and --grid go together: a calibration and the grid its views form")
+        fail("--rig and --grid go together: a calibration and the grid its views form")
     if rig_path is not None:
         from teleview.calibration.assessment import load_grid
         from teleview.rig.load import load_rig
@@ -168,7 +165,7 @@ def assess(
             rig = load_rig(rig_path)
             grid, rows, cols, col_sp, row_sp = load_grid(grid_path, set(rig.cameras))
         except (RigError, ValueError) as exc:
-            _fail(str(exc))
+            fail(str(exc))
         cams = {f"cam{r}@pos{c}": rig.camera(name) for (r, c), name in grid.items()}
         est = estimate_from_cameras(cams, rows, cols, rig.name, model)
         a = assess_grid(est, rows, cols, col_sp, row_sp)
@@ -273,20 +270,20 @@ def targetless(
     stems = [p.stem for p in images]
     for name in known_distance[:2]:
         if name not in stems:
-            _fail(f"--known-distance: {name!r} is not one of the images ({', '.join(stems[:5])}...)")
+            fail(f"--known-distance: {name!r} is not one of the images ({', '.join(stems[:5])}...)")
     if not known_distance[2] > 0:
-        _fail(f"--known-distance: the distance must be positive metres, got {known_distance[2]}")
+        fail(f"--known-distance: the distance must be positive metres, got {known_distance[2]}")
     grid = None
     if grid_path is not None:
         try:
             cells = load_grid(grid_path, set(stems))[0]
         except ValueError as exc:
-            _fail(str(exc))
+            fail(str(exc))
         grid = {name: rc for rc, name in cells.items()}
     try:
         res = calibrate_targetless(images, work, known_distance, grid=grid)
     except ValueError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     timing = ", ".join(f"{k} {v:.1f} s" for k, v in res.timing_s.items())
     typer.echo(
         f"registered {len(res.cameras)}/{len(images)} images, reprojection {res.mean_reprojection_error_px:.3f} px"
@@ -388,27 +385,27 @@ def lidar(
     from teleview.rig.model import RigError
 
     if len(image) != len(scan):
-        _fail(f"{len(image)} --image but {len(scan)} --scan: give one image per scan")
+        fail(f"{len(image)} --image but {len(scan)} --scan: give one image per scan")
     offset: float | None = None
     if edge_offset != "profile":
         try:
             offset = float(edge_offset)
         except ValueError:
-            _fail(f"--edge-offset {edge_offset!r}: give a number (0 to 1, typically) or 'profile'")
+            fail(f"--edge-offset {edge_offset!r}: give a number (0 to 1, typically) or 'profile'")
     try:
         rig = load_rig(rig_path)
         cam = rig.camera(camera)
         lid = rig.lidar(lidar_name)
     except (RigError, KeyError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     frames = []
     for ip, sp in zip(image, scan, strict=True):
         img = cv2.imread(str(ip))
         if img is None:
-            _fail(f"{ip}: cannot read image")
+            fail(f"{ip}: cannot read image")
         raw = np.fromfile(sp, dtype=np.float32)
         if raw.size == 0 or raw.size % 4:
-            _fail(
+            fail(
                 f"{sp}: expected float32 x y z reflectance records (size a multiple of 16 bytes), got {raw.size * 4} bytes"
             )
         frames.append(
@@ -445,7 +442,7 @@ def lidar(
         elif not profiled:
             est, info = refine_lidar_by_edges(frames, start, edge_offset=offset)
     except ValueError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     dt, dr = pose_difference(est, start)
     typer.echo(
         f"edge score {info['start_score']:.4f} -> {info['final_score']:.4f}; correction {dt * 100:.2f} cm, "

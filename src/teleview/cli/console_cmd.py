@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from teleview.cli.errors import fail
+
 
 def register(app: typer.Typer) -> None:
     app.command("console")(console)
@@ -38,14 +40,14 @@ def console(
     out: Path = typer.Option(Path("out/console"), "--out", "-o", help="Headless: output folder."),
 ) -> None:
     """The operator console: camera views, lidar and derived views live in a browser, with timing and drops."""
-    from teleview.cli.sources_cmd import _fail, _open
+    from teleview.cli.sources_cmd import _open
     from teleview.console.run import run_headless, serve
 
     src = _open(source, None, realtime=not headless)
     if headless:
         snap = run_headless(src, out, frames)
         if not sum(snap["images_written"].values()):
-            _fail(
+            fail(
                 f"{source}: no frame came through the console's pipeline"
                 + (f" ({snap['error']})" if snap.get("error") else "")
                 + f"; `teleview info {source}` shows what the source delivers"

@@ -7,10 +7,13 @@ import os
 
 import typer
 
+from teleview.cli.errors import CliGroup
+
 # teleview writes figures to files; never let pyplot pick a GUI backend (and abort without a display)
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 app = typer.Typer(
+    cls=CliGroup,
     name="teleview",
     help="Augmented Telepresence from multi-camera and lidar rigs: sources, recording, inspection, the demo, "
     "and the engineering tools (calibration, sync analysis, QoE studies).",

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from teleview.cli.errors import fail
+
 qoe_app = typer.Typer(
     name="qoe",
     help="Quality-of-experience studies (thesis Papers IV-V): trial plans from a study TOML, validation of the "
@@ -19,11 +21,6 @@ def register(app: typer.Typer) -> None:
     app.add_typer(qoe_app, name="qoe")
 
 
-def _fail(msg: str) -> None:
-    typer.echo(msg, err=True)
-    raise typer.Exit(1)
-
-
 def _load_inputs(data: Path, study: Path | None, plan: Path | None):
     from teleview.qoe.data import QoEDataError, load_table
     from teleview.qoe.plan import StudyError, load_study
@@ -31,18 +28,18 @@ def _load_inputs(data: Path, study: Path | None, plan: Path | None):
     try:
         st = load_study(study) if study else None
     except StudyError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     pl = None
     if plan is not None:
         import pandas as pd
 
         if not plan.exists():
-            _fail(f"{plan}: plan file not found")
+            fail(f"{plan}: plan file not found")
         pl = pd.read_csv(plan, dtype={"participant": str})
     try:
         table = load_table(data, st, pl)
     except (QoEDataError, FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     return table, st
 
 
@@ -63,10 +60,10 @@ def plan_cmd(
     try:
         st = load_study(study)
     except StudyError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if order is not None:
         if order not in ORDER_SCHEMES:
-            _fail(f"--order: {order!r} is not one of {list(ORDER_SCHEMES)}")
+            fail(f"--order: {order!r} is not one of {list(ORDER_SCHEMES)}")
         st = dataclasses.replace(st, order=order)
     if seed is not None:
         st = dataclasses.replace(st, seed=seed)
@@ -99,7 +96,7 @@ def simulate_cmd(
     try:
         st = load_study(study)
     except StudyError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     pl = pd.read_csv(plan, dtype={"participant": str}) if plan else make_plan(st, participants)
     table = simulate(st, pl, SimulationSettings(first_factor_drop=drop, recovery=recovery, seed=seed))
     write_table(table, out)
@@ -222,7 +219,7 @@ def power_cmd(
     try:
         n = paired_sample_size(delta, sdd, power, alpha)
     except ValueError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     typer.echo(
         f"paired t-test: delta = {delta} MOS, sd = {sd}, rho = {rho} -> sd_diff = {sdd:.3f}, "
         f"d_z = {abs(delta) / sdd:.3f}: {n} participants for power {power} at alpha {alpha}"

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import typer
 
+from teleview.cli.errors import fail
+
 SOURCE_HELP = "What to read: sim[:key=value,...], kitti:PATH, PATH.mcap (or mcap:PATH), gst:<GStreamer source description>."
 RIG_HELP = (
     "Rig file (rig.toml, KITTI or OpenCV calibration) replacing the source's rig (mcap and gst sources)."
@@ -74,14 +76,7 @@ def _open(spec: str, rig: Path | None, realtime: bool | None = None, camera: str
     try:
         return open_source(spec, rig=rig, realtime=realtime, camera=camera)
     except (SourceSpecError, McapError, RigError, GstSourceError, ValueError) as exc:
-        _fail(str(exc))
-
-
-def _fail(message: str) -> None:
-    from rich.console import Console
-
-    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, markup=True, soft_wrap=True)
-    raise typer.Exit(2)
+        fail(str(exc))
 
 
 def _limits_text(duration_s: float | None, frames: int | None) -> str:
@@ -131,9 +126,9 @@ def record_cmd(
     from teleview.sensors.mcap_io import McapError, record
 
     if image_format not in ("jpeg", "png"):
-        _fail(f"--image-format must be jpeg or png, got {image_format!r}")
+        fail(f"--image-format must be jpeg or png, got {image_format!r}")
     if duration_s is not None and frames is not None:
-        _fail("give --duration or --frames, not both")
+        fail("give --duration or --frames, not both")
     console = Console(stderr=True)
     _warm_up_encoders()  # before a live source starts, so its first frames are not dropped while modules load
     src = _open(source, rig, realtime=realtime, camera=camera)
@@ -169,7 +164,7 @@ def record_cmd(
                 jpeg_quality=jpeg_quality,
             )
         except (McapError, OSError) as exc:
-            _fail(str(exc))
+            fail(str(exc))
     per = ", ".join(f"{k} {v}" for k, v in sorted(stats.samples.items())) or "nothing"
     extra = f", {stats.dropped} frames dropped by the source" if stats.dropped else ""
     typer.echo(
@@ -395,11 +390,11 @@ def view_cmd(
     from teleview.sources.rerun_log import RerunViewerError, log_source, open_recording
 
     if not (rerun_file or spawn or serve):
-        _fail("choose where to send it: --rerun out.rrd, --spawn (a native viewer) or --serve")
+        fail("choose where to send it: --rerun out.rrd, --spawn (a native viewer) or --serve")
     if color_by not in ("range", "intensity"):
-        _fail(f"--color-by must be range or intensity, got {color_by!r}")
+        fail(f"--color-by must be range or intensity, got {color_by!r}")
     if duration_s is not None and frames is not None:
-        _fail("give --duration or --frames, not both")
+        fail("give --duration or --frames, not both")
     console = Console(stderr=True)
     try:
         rec, url = open_recording(
@@ -411,7 +406,7 @@ def view_cmd(
             bind_ip=bind,
         )
     except RerunViewerError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if url:
         console.print(
             f"serving at {url} (web viewer: http://127.0.0.1:{web_port}); Ctrl-C to stop", highlight=False

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import typer
 
+from teleview.cli.errors import fail
+
 sync_app = typer.Typer(
     name="sync",
     help="Camera synchronisation and depth uncertainty (Paper II): an object moving at speed v, seen by two "
@@ -27,16 +29,11 @@ def register(app: typer.Typer) -> None:
     app.add_typer(sync_app, name="sync")
 
 
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(2)
-
-
 def _depth_range(depth_min: float, depth_max: float) -> tuple[float, float] | None:
     if depth_max <= 0 or math.isinf(depth_max):
         return None if depth_min <= 0 else (depth_min, math.inf)
     if not 0 <= depth_min < depth_max:
-        _fail(f"--depth-min {depth_min} must be >= 0 and below --depth-max {depth_max}")
+        fail(f"--depth-min {depth_min} must be >= 0 and below --depth-max {depth_max}")
     return depth_min, depth_max
 
 
@@ -56,7 +53,7 @@ def figure_cmd(
     from teleview.sync.figures import FigureSetup, reproduce
 
     if width % 4:
-        _fail(f"--width {width} must be a multiple of 4 (4:3 images)")
+        fail(f"--width {width} must be a multiple of 4 (4:3 images)")
     setup = FigureSetup(
         width=width,
         height=width * 3 // 4,
@@ -104,14 +101,14 @@ def design_cmd(
     from teleview.sync.rig_matrix import rig_cameras
 
     if speed < 0:
-        _fail(f"--speed must be >= 0 m/s, got {speed}")
+        fail(f"--speed must be >= 0 m/s, got {speed}")
     if max_uncertainty <= 0:
-        _fail(f"--max-uncertainty must be > 0 m, got {max_uncertainty}")
+        fail(f"--max-uncertainty must be > 0 m, got {max_uncertainty}")
     try:
         r = load_rig(rig, rectified=rectified) if rig_format(rig) == "kitti-raw" else load_rig(rig)
         specs = rig_cameras(r)
     except RigError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     rng = _depth_range(depth_min, depth_max)
     stats = [None] if percentile is None else [None, percentile]
     rows = []
@@ -190,7 +187,7 @@ def from_timestamps_cmd(
     from teleview.sync.timestamps import TimestampError
 
     if speed < 0:
-        _fail(f"--speed must be >= 0 m/s, got {speed}")
+        fail(f"--speed must be >= 0 m/s, got {speed}")
     try:
         report = analyse_logs(
             path, speed_m_s=speed, rig_path=rig,
@@ -198,7 +195,7 @@ def from_timestamps_cmd(
             depth_range_m=_depth_range(depth_min, depth_max), rel_half_width=precision, scale=scale, seed=seed,
         )  # fmt: skip
     except (TimestampError, RigError, FileNotFoundError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     console = Console(width=max(Console().width, 110))
     table = Table(title=f"sync errors in {path.name}; geometry: {report['geometry']}; v = {speed:g} m/s")
     for col in ("pair", "frames", "mean Δt ms", "sd ms", "p95 |Δt| ms", "max |Δt| ms", "at mean |Δt|",
@@ -244,11 +241,11 @@ def optimise_cmd(
     from teleview.sync.design import optimise_convergence, pinhole_camera
 
     if speed < 0:
-        _fail(f"--speed must be >= 0 m/s, got {speed}")
+        fail(f"--speed must be >= 0 m/s, got {speed}")
     try:
         bases = [float(b) for b in baselines.split(",")]
     except ValueError:
-        _fail(f"--baselines must be comma-separated numbers in metres, got {baselines!r}")
+        fail(f"--baselines must be comma-separated numbers in metres, got {baselines!r}")
     try:
         res = optimise_convergence(
             pinhole_camera("cam", width, width * 3 // 4, hfov), speed_m_s=speed, sync_error_s=sync_ms * 1e-3,
@@ -257,7 +254,7 @@ def optimise_cmd(
             depth_range_m=_depth_range(depth_min, depth_max),
         )  # fmt: skip
     except ValueError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     table = Table(title=f"mean Δd at v = {speed:g} m/s, Δt = {sync_ms:g} ms (overlap at {overlap_depth:g} m)")
     for col in ("baseline m", "convergence °", "overlap", "mean Δd m", ""):
         table.add_column(col, justify="right")

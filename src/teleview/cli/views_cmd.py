@@ -8,6 +8,8 @@ from pathlib import Path
 
 import typer
 
+from teleview.cli.errors import fail
+
 eval_app = typer.Typer(
     help="Measure teleview's stages against ground truth and baselines.", no_args_is_help=True
 )
@@ -38,7 +40,7 @@ def render(
     import numpy as np
     from rich.progress import Progress
 
-    from teleview.cli.sources_cmd import _fail, _open
+    from teleview.cli.sources_cmd import _open
     from teleview.console.view_producer import colourise_depth
     from teleview.sensors import Frame, Scan
     from teleview.views import PipelineConfig, ViewPipeline, tune_allocator
@@ -107,7 +109,7 @@ def render(
     (out / "timing.json").write_text(json.dumps(summary, indent=2))
     if done == 0:
         got = ", ".join(f"{n} {c}" for n, c in delivered.items()) or "none"
-        _fail(
+        fail(
             f"{source}: rendered 0 frames: the source ended without a frame of camera {pipe.camera_a}, the camera "
             f"the views are made for (frames it delivered: {got}); check it with 'teleview info {source}'"
         )
@@ -130,11 +132,10 @@ def eval_views(
 
     from rich.console import Console
 
-    from teleview.cli.sources_cmd import _fail
     from teleview.views.evaluate import format_table, run_all
 
     if data is not None and not (data / "kitti" / "object" / "calib").is_dir():
-        _fail(
+        fail(
             f"--data {data}: no KITTI object frames (expected {data / 'kitti' / 'object'} with calib/, image_2/, "
             "velodyne/); give the shared data folder, or leave --data out to skip the KITTI measurement"
         )

@@ -1,0 +1,132 @@
+"""The command line's one error policy.
+
+A user error (a bad file, field, option or spec; an output that may not be written) is one line on stderr,
+``error: ...``, and exit code 2, with no traceback. Anything else is a bug in teleview: its traceback and exit
+code 1. Commands call :func:`fail` for what they check themselves; the library's user-error classes
+(:data:`USER_ERRORS`) are caught once, where the app runs (:class:`CliGroup`), so a command never needs its own
+``except`` to turn a library error into a message. Usage errors (an unknown option, a value out of an option's
+range) are one line too.
+"""
+
+from __future__ import annotations
+
+import errno
+import re
+import sys
+from typing import NoReturn
+
+import typer
+from typer._click import exceptions as click_errors  # typer carries its own copy of click and its errors
+from typer.core import TyperGroup
+
+__all__ = ["CliGroup", "USER_ERRORS", "fail", "is_user_error", "one_line", "warn"]
+
+#: The library's user-error classes, as (module, class). Looked up only in modules already imported: an
+#: exception of a class whose module was never imported cannot have been raised, so this costs no import.
+USER_ERRORS: tuple[tuple[str, str], ...] = (
+    ("teleview.files", "FileError"),
+    ("teleview.files", "OutputError"),
+    ("teleview.untrusted", "UntrustedInputError"),
+    ("teleview.rig.model", "RigError"),
+    ("teleview.sensors.types", "SensorDataError"),
+    ("teleview.sensors.mcap_io", "McapError"),
+    ("teleview.sim.config", "SimConfigError"),
+    ("teleview.sources", "SourceSpecError"),
+    ("teleview.sources.rerun_log", "RerunViewerError"),
+    ("teleview.transport.topology", "TopologyError"),
+    ("teleview.transport.metadata", "MetadataError"),
+    ("teleview.transport.gst_source", "GstSourceError"),
+    ("teleview.calibration.calibrate", "CalibrationError"),
+    ("teleview.calibration.targets", "BoardError"),
+    ("teleview.sync.timestamps", "TimestampError"),
+    ("teleview.qoe.data", "QoEDataError"),
+    ("teleview.qoe.plan", "StudyError"),
+    ("teleview.immersive.session", "SessionError"),
+    ("teleview.console.immersive_app", "PlanMismatch"),
+    ("teleview.cli.demo_transport", "SiteError"),
+)
+
+#: Operating-system errors a user causes (a missing input, no permission, a full disk): one line, exit 2.
+_USER_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError)
+_USER_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.ENAMETOOLONG, errno.ELOOP}
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    found: list[type[BaseException]] = list(_USER_OS_ERRORS)
+    for module_name, class_name in USER_ERRORS:
+        module = sys.modules.get(module_name)
+        cls = getattr(module, class_name, None) if module is not None else None
+        if isinstance(cls, type) and issubclass(cls, BaseException):
+            found.append(cls)
+    return tuple(found)
+
+
+def is_user_error(exc: BaseException) -> bool:
+    """True when ``exc`` is the user's to fix (one line, exit 2), False when it is a bug (traceback, exit 1)."""
+    if isinstance(exc, _user_error_types()):
+        return True
+    return type(exc) is OSError and exc.errno in _USER_ERRNOS
+
+
+def one_line(message: str) -> str:
+    """``message`` folded onto one line: an indented list after a colon becomes '; '-separated items."""
+    text = re.sub(r":\s*\n\s*", ": ", str(message).strip())
+    return re.sub(r"\s*\n\s*", "; ", text)
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        where = exc.filename if exc.filename is not None else ""
+        also = f" -> {exc.filename2}" if exc.filename2 is not None else ""
+        return f"{where}{also}: {exc.strerror}" if where else exc.strerror
+    text = str(exc)
+    if isinstance(exc, KeyError) and len(exc.args) == 1 and isinstance(exc.args[0], str):
+        text = exc.args[0]
+    return text or type(exc).__name__
+
+
+def fail(message: str) -> NoReturn:
+    """Print ``error: message`` as one line on stderr and exit with code 2 (a user error)."""
+    typer.echo(f"error: {one_line(message)}", err=True)
+    raise typer.Exit(2)
+
+
+def warn(message: str) -> None:
+    """Print ``warning: message`` as one line on stderr; the command goes on."""
+    typer.echo(f"warning: {one_line(message)}", err=True)
+
+
+class CliGroup(TyperGroup):
+    """The top-level command group: runs every command under the error policy of this module."""
+
+    def invoke(self, ctx: typer.Context):
+        try:
+            return super().invoke(ctx)
+        except (typer.Exit, click_errors.ClickException, typer.Abort):
+            raise
+        except Exception as exc:
+            if not is_user_error(exc):
+                raise
+            fail(_describe(exc))
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click_errors.NoArgsIsHelpError as exc:
+            from typer import rich_utils
+
+            rich_utils.rich_format_error(exc)
+            sys.exit(exc.exit_code)
+        except click_errors.UsageError as exc:
+            where = exc.ctx.command_path if exc.ctx is not None else "teleview"
+            typer.echo(f"error: {one_line(exc.format_message())} (see '{where} --help')", err=True)
+            sys.exit(exc.exit_code)
+        except click_errors.ClickException as exc:
+            typer.echo(f"error: {one_line(exc.format_message())}", err=True)
+            sys.exit(exc.exit_code)
+        except typer.Abort:
+            typer.echo("Aborted!", err=True)
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
