@@ -69,6 +69,17 @@ def load_rig(path: str | Path, **options) -> Rig:
     ``translation_scale``/``names`` (OpenCV), ``name``.
     """
     p = Path(path)
+    try:
+        return _load(p, options)
+    except RigError as exc:
+        if str(p) in str(exc):
+            raise
+        raise RigError(f"{p}: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise RigError(f"{p}: not UTF-8 text (byte {exc.start}); expected a rig description") from None
+
+
+def _load(p: Path, options: dict) -> Rig:
     fmt = rig_format(p)
     if fmt == "rig.toml":
         if options:

@@ -7,17 +7,81 @@ have added to read rig time (``rig_ns = sensor_ns + clock_offset_ns``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from teleview.geometry import CameraModel, invert, is_rigid
 
-__all__ = ["CameraSpec", "LidarSpec", "Box", "Rig", "RigError"]
+__all__ = [
+    "CameraSpec",
+    "LidarSpec",
+    "Box",
+    "Rig",
+    "RigError",
+    "MAX_IMAGE_SIDE_PX",
+    "MAX_TRANSLATION_M",
+    "MAX_LIDAR_BEAMS",
+    "MAX_LIDAR_COLUMNS",
+    "MAX_RATE_HZ",
+]
+
+#: largest image width or height a rig may have (pixels): 16K, beyond any camera teleview drives
+MAX_IMAGE_SIDE_PX = 16384
+#: largest distance of a sensor or box from the rig origin (metres); a rig is one machine
+MAX_TRANSLATION_M = 1e4
+#: most beams and columns per sweep a lidar may have
+MAX_LIDAR_BEAMS = 1024
+MAX_LIDAR_COLUMNS = 65536
+#: highest camera or lidar rate (Hz)
+MAX_RATE_HZ = 10000.0
 
 
 class RigError(ValueError):
     """A rig description is inconsistent or a file describing one is malformed (the message names where)."""
+
+
+def _check_rate(where: str, rate_hz: float) -> None:
+    if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and 0 < rate_hz <= MAX_RATE_HZ):
+        raise RigError(f"{where}: rate_hz: expected a rate in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz!r}")
+
+
+def check_pose(where: str, field_name: str, transform: np.ndarray) -> None:
+    """A sensor's pose must be rigid (orthonormal rotation, det +1) and within MAX_TRANSLATION_M of the origin."""
+    t = np.asarray(transform, dtype=np.float64)
+    if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+        raise RigError(f"{where}: {field_name}: expected a finite 4x4 transform")
+    if not is_rigid(t):
+        raise RigError(
+            f"{where}: {field_name}: expected a rigid transform (orthonormal rotation with det +1, last row "
+            "[0 0 0 1])"
+        )
+    dist = float(np.abs(t[:3, 3]).max())
+    dist = float(np.linalg.norm(t[:3, 3])) if dist < MAX_TRANSLATION_M else dist
+    if not dist < MAX_TRANSLATION_M:
+        raise RigError(
+            f"{where}: {field_name}.translation_m: expected within {MAX_TRANSLATION_M:g} m of the rig origin, "
+            f"got {t[:3, 3].tolist()} ({dist:.4g} m)"
+        )
+
+
+def check_camera(model: CameraModel, where: str | None = None) -> None:
+    """The numbers of a rig camera: size at most MAX_IMAGE_SIDE_PX, principal point inside the image (pixel
+    centres run from 0 to width - 1, the image's edges are half a pixel beyond), pose rigid and bounded."""
+    w = where or f"camera {model.name!r}"
+    for field_name, v in (("width", model.width), ("height", model.height)):
+        if not 0 < v <= MAX_IMAGE_SIDE_PX:
+            raise RigError(f"{w}: {field_name}: expected 1 to {MAX_IMAGE_SIDE_PX} pixels, got {v}")
+    for field_name, v, side in (("cx", model.cx, model.width), ("cy", model.cy, model.height)):
+        if not -0.5 <= v <= side - 0.5:
+            raise RigError(
+                f"{w}: {field_name}: expected the principal point inside the image (-0.5 to {side - 0.5:g} px), "
+                f"got {v:g}"
+            )
+    if not np.all(np.isfinite(model.K)):
+        raise RigError(f"{w}: K: expected finite intrinsics")
+    check_pose(w, "rig_from_camera", model.world_from_camera)
 
 
 @dataclass(frozen=True, eq=False)
@@ -29,6 +93,16 @@ class CameraSpec:
     clock_offset_ns: int = 0
     #: rolling-shutter line time (ns per image row); 0 for a global shutter
     line_time_ns: float = 0.0
+
+    def __post_init__(self) -> None:
+        where = f"camera {self.model.name!r}"
+        check_camera(self.model, where)
+        _check_rate(where, self.rate_hz)
+        if not (math.isfinite(self.line_time_ns) and 0 <= self.line_time_ns <= 1e9 / self.model.height):
+            raise RigError(
+                f"{where}: line_time_ns: expected 0 (global shutter) up to a readout of 1 s "
+                f"({1e9 / self.model.height:g} ns per row), got {self.line_time_ns!r}"
+            )
 
     @property
     def name(self) -> str:
@@ -55,8 +129,21 @@ class LidarSpec:
 
     def __post_init__(self) -> None:
         t = np.array(self.rig_from_lidar, dtype=np.float64)
+        where = f"lidar {self.name!r}"
         if not is_rigid(t):
-            raise RigError(f"lidar {self.name!r}: rig_from_lidar must be a rigid 4x4 transform")
+            raise RigError(f"{where}: rig_from_lidar must be a rigid 4x4 transform")
+        check_pose(where, "rig_from_lidar", t)
+        _check_rate(where, self.rate_hz)
+        for field_name, v, most in (
+            ("beams", self.beams, MAX_LIDAR_BEAMS),
+            ("columns", self.columns, MAX_LIDAR_COLUMNS),
+        ):
+            if v is not None and not 0 < v <= most:
+                raise RigError(f"{where}: {field_name}: expected 1 to {most}, got {v}")
+        if self.max_range_m is not None and not (0 < self.max_range_m <= MAX_TRANSLATION_M):
+            raise RigError(
+                f"{where}: max_range_m: expected a range in (0, {MAX_TRANSLATION_M:g}] m, got {self.max_range_m!r}"
+            )
         t.setflags(write=False)
         object.__setattr__(self, "rig_from_lidar", t)
 
@@ -73,8 +160,12 @@ class Box:
         t = np.array(self.rig_from_box, dtype=np.float64)
         if not is_rigid(t):
             raise RigError(f"box {self.name!r}: rig_from_box must be a rigid 4x4 transform")
-        if len(self.size_m) != 3 or any(not (s > 0) for s in self.size_m):
-            raise RigError(f"box {self.name!r}: size_m must be three positive lengths, got {self.size_m}")
+        if len(self.size_m) != 3 or any(not (0 < s < MAX_TRANSLATION_M) for s in self.size_m):
+            raise RigError(
+                f"box {self.name!r}: size_m must be three positive lengths below {MAX_TRANSLATION_M:g} m, "
+                f"got {self.size_m}"
+            )
+        check_pose(f"box {self.name!r}", "rig_from_box", t)
         t.setflags(write=False)
         object.__setattr__(self, "rig_from_box", t)
         object.__setattr__(self, "size_m", tuple(float(s) for s in self.size_m))

@@ -19,7 +19,17 @@ import numpy as np
 
 from teleview.geometry import FISHEYE, PINHOLE, CameraModel, as_transform, is_rigid, rotation_from_rvec
 
-from .model import Box, CameraSpec, LidarSpec, Rig, RigError
+from .model import (
+    MAX_IMAGE_SIDE_PX,
+    MAX_LIDAR_BEAMS,
+    MAX_LIDAR_COLUMNS,
+    MAX_TRANSLATION_M,
+    Box,
+    CameraSpec,
+    LidarSpec,
+    Rig,
+    RigError,
+)
 
 __all__ = [
     "FORMAT",
@@ -207,10 +217,11 @@ def rig_to_toml(rig: Rig) -> str:
 
 
 def save_rig(rig: Rig, path: str | Path) -> Path:
-    """Write ``rig`` as rig.toml to ``path`` (parent folders must exist); returns the path."""
-    p = Path(path)
-    p.write_text(rig_to_toml(rig), encoding="utf-8")
-    return p
+    """Write ``rig`` as rig.toml to ``path`` (parent folders must exist); returns the path. The file is written
+    under a temporary name and renamed when complete, so an existing rig is replaced only by a whole one."""
+    from teleview.files import write_text
+
+    return write_text(path, rig_to_toml(rig))
 
 
 # -- reading -------------------------------------------------------------------------------------------------------
@@ -267,7 +278,9 @@ class _Reader:
             raise self.fail(field, "a number >= 0", val)
         return v
 
-    def integer(self, table: dict, key: str, where: str, default=None, positive=False, required=False):
+    def integer(
+        self, table: dict, key: str, where: str, default=None, positive=False, required=False, maximum=None
+    ):
         field = f"{where}.{key}"
         if key not in table:
             if required:
@@ -278,6 +291,8 @@ class _Reader:
             raise self.fail(field, "an integer", val)
         if positive and val <= 0:
             raise self.fail(field, "a positive integer", val)
+        if maximum is not None and val > maximum:
+            raise self.fail(field, f"an integer up to {maximum}", val)
         return int(val)
 
     def vector(self, table: dict, key: str, where: str, length=None, required=True) -> np.ndarray | None:
@@ -314,6 +329,15 @@ class _Reader:
         table = self.table(parent, key, where)
         self.check_keys(table, _POSE_KEYS, field)
         translation = self.vector(table, "translation_m", field, length=3)
+        if not (
+            np.abs(translation).max() < MAX_TRANSLATION_M
+            and float(np.linalg.norm(translation)) < MAX_TRANSLATION_M
+        ):
+            raise self.fail(
+                f"{field}.translation_m",
+                f"a position within {MAX_TRANSLATION_M:g} m of the rig origin",
+                translation.tolist(),
+            )
         given = [k for k in _ROTATION_KEYS if k in table]
         if len(given) != 1:
             raise self.fail(
@@ -341,12 +365,19 @@ def _camera(rd: _Reader, name: str, tab: dict, where: str) -> CameraSpec:
     if not isinstance(tab, dict):
         raise rd.fail(where, "a table", tab)
     rd.check_keys(tab, _CAMERA_KEYS, where)
-    width = rd.integer(tab, "width", where, positive=True, required=True)
-    height = rd.integer(tab, "height", where, positive=True, required=True)
+    width = rd.integer(tab, "width", where, positive=True, required=True, maximum=MAX_IMAGE_SIDE_PX)
+    height = rd.integer(tab, "height", where, positive=True, required=True, maximum=MAX_IMAGE_SIDE_PX)
     fx = rd.number(tab, "fx", where, positive=True)
     fy = rd.number(tab, "fy", where, positive=True)
     cx = rd.number(tab, "cx", where)
     cy = rd.number(tab, "cy", where)
+    for key, v, side in (("cx", cx, width), ("cy", cy, height)):
+        if not -0.5 <= v <= side - 0.5:
+            raise rd.fail(
+                f"{where}.{key}",
+                f"a principal point inside the image (-0.5 to {side - 0.5:g} px for a {width}x{height} image)",
+                tab[key],
+            )
     skew = rd.number(tab, "skew", where, default=0.0)
     model_name = tab.get("distortion_model", "opencv")
     if not isinstance(model_name, str) or model_name not in DISTORTION_MODELS:
@@ -372,12 +403,13 @@ def _camera(rd: _Reader, name: str, tab: dict, where: str) -> CameraSpec:
         cam = CameraModel(name, width, height, k, dist, pose, model)
     except ValueError as exc:
         raise RigError(f"{rd.source}: {where}: {exc}") from None
-    return CameraSpec(
-        cam,
-        rate_hz=rd.number(tab, "rate_hz", where, default=25.0, positive=True),
-        clock_offset_ns=rd.integer(tab, "clock_offset_ns", where, default=0),
-        line_time_ns=rd.number(tab, "line_time_ns", where, default=0.0, nonneg=True),
-    )
+    rate_hz = rd.number(tab, "rate_hz", where, default=25.0, positive=True)
+    clock_offset_ns = rd.integer(tab, "clock_offset_ns", where, default=0)
+    line_time_ns = rd.number(tab, "line_time_ns", where, default=0.0, nonneg=True)
+    try:
+        return CameraSpec(cam, rate_hz=rate_hz, clock_offset_ns=clock_offset_ns, line_time_ns=line_time_ns)
+    except RigError as exc:
+        raise RigError(f"{rd.source}: {where}: {str(exc).split(': ', 1)[-1]}") from None
 
 
 def _lidar(rd: _Reader, name: str, tab: dict, where: str) -> LidarSpec:
@@ -394,16 +426,21 @@ def _lidar(rd: _Reader, name: str, tab: dict, where: str) -> LidarSpec:
     max_range = rd.number(tab, "max_range_m", where, default=-1.0)
     if "max_range_m" in tab and not max_range > 0:
         raise rd.fail(f"{where}.max_range_m", "a positive number", tab["max_range_m"])
-    return LidarSpec(
-        name,
+    if fov is not None and not (-90 <= fov[0] and fov[1] <= 90):
+        raise rd.fail(f"{where}.vertical_fov_deg", "beam elevations within [-90, 90] degrees", fov.tolist())
+    fields = dict(
         rig_from_lidar=rd.pose(tab, "rig_from_lidar", where),
         rate_hz=rd.number(tab, "rate_hz", where, default=10.0, positive=True),
         clock_offset_ns=rd.integer(tab, "clock_offset_ns", where, default=0),
-        beams=rd.integer(tab, "beams", where, positive=True),
-        columns=rd.integer(tab, "columns", where, positive=True),
+        beams=rd.integer(tab, "beams", where, positive=True, maximum=MAX_LIDAR_BEAMS),
+        columns=rd.integer(tab, "columns", where, positive=True, maximum=MAX_LIDAR_COLUMNS),
         vertical_fov_deg=None if fov is None else (float(fov[0]), float(fov[1])),
         max_range_m=max_range if "max_range_m" in tab else None,
     )
+    try:
+        return LidarSpec(name, **fields)
+    except RigError as exc:
+        raise RigError(f"{rd.source}: {where}: {str(exc).split(': ', 1)[-1]}") from None
 
 
 def _box(rd: _Reader, name: str, tab: dict, where: str) -> Box:
@@ -413,7 +450,11 @@ def _box(rd: _Reader, name: str, tab: dict, where: str) -> Box:
     size = rd.vector(tab, "size_m", where, length=3)
     if not np.all(size > 0):
         raise rd.fail(f"{where}.size_m", "three positive lengths in metres", size.tolist())
-    return Box(name, rd.pose(tab, "rig_from_box", where), tuple(float(s) for s in size))
+    pose = rd.pose(tab, "rig_from_box", where)
+    try:
+        return Box(name, pose, tuple(float(s) for s in size))
+    except RigError as exc:
+        raise RigError(f"{rd.source}: {where}: {str(exc).split(': ', 1)[-1]}") from None
 
 
 def rig_from_toml(text: str, source: str = "<string>") -> Rig:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from teleview.rig.model import MAX_IMAGE_SIDE_PX, MAX_LIDAR_BEAMS, MAX_LIDAR_COLUMNS, MAX_RATE_HZ
+
 __all__ = [
     "CameraConfig",
     "LidarConfig",
@@ -64,12 +66,25 @@ class CameraConfig:
         _check(bool(self.name), w, "name must be non-empty")
         _check(len(self.position_m) == 3, w, f"position_m must be (x, y, z) metres, got {self.position_m}")
         _check(
-            self.width > 0 and self.height > 0,
+            0 < self.width <= MAX_IMAGE_SIDE_PX and 0 < self.height <= MAX_IMAGE_SIDE_PX,
             w,
-            f"width/height must be positive, got {self.width}x{self.height}",
+            f"width/height must be 1 to {MAX_IMAGE_SIDE_PX} pixels, got {self.width}x{self.height}",
         )
-        _check(self.fx_px > 0 and (self.fy_px is None or self.fy_px > 0), w, "fx_px/fy_px must be positive")
-        _check(self.rate_hz > 0, w, f"rate_hz must be positive, got {self.rate_hz}")
+        _check(
+            all(math.isfinite(v) for v in self.position_m),
+            w,
+            f"position_m must be finite metres, got {self.position_m}",
+        )
+        _check(
+            math.isfinite(self.fx_px) and self.fx_px > 0 and (self.fy_px is None or self.fy_px > 0),
+            w,
+            "fx_px/fy_px must be positive",
+        )
+        _check(
+            math.isfinite(self.rate_hz) and 0 < self.rate_hz <= MAX_RATE_HZ,
+            w,
+            f"rate_hz must be in (0, {MAX_RATE_HZ:g}] Hz, got {self.rate_hz}",
+        )
         _check(
             len(self.dist) in (0, 4, 5, 8, 12),
             w,
@@ -113,11 +128,16 @@ class LidarConfig:
     def validate(self) -> None:
         w = f"lidar {self.name!r}"
         _check(
-            self.beams >= 1 and self.columns >= 1,
+            1 <= self.beams <= MAX_LIDAR_BEAMS and 1 <= self.columns <= MAX_LIDAR_COLUMNS,
             w,
-            f"beams/columns must be >= 1, got {self.beams}/{self.columns}",
+            f"beams must be 1 to {MAX_LIDAR_BEAMS} and columns 1 to {MAX_LIDAR_COLUMNS}, "
+            f"got {self.beams}/{self.columns}",
         )
-        _check(self.rate_hz > 0, w, f"rate_hz must be positive, got {self.rate_hz}")
+        _check(
+            math.isfinite(self.rate_hz) and 0 < self.rate_hz <= MAX_RATE_HZ,
+            w,
+            f"rate_hz must be in (0, {MAX_RATE_HZ:g}] Hz, got {self.rate_hz}",
+        )
         lo, hi = self.vertical_fov_deg
         _check(
             -90 < lo <= hi < 90,

@@ -16,6 +16,7 @@ A rig override (``rig=``, ``--rig rig.toml``) applies to ``mcap`` (replaces the 
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 from teleview.rig import Rig
@@ -66,11 +67,14 @@ def _bool(key: str, text: str) -> bool:
 
 def _number(key: str, text: str, kind):
     try:
-        return kind(text)
+        value = kind(text)
     except ValueError:
         raise SourceSpecError(
             f"sim option {key}={text!r}: expected {'an integer' if kind is int else 'a number'}"
         ) from None
+    if not math.isfinite(value):
+        raise SourceSpecError(f"sim option {key}={text!r}: expected a finite number")
+    return value
 
 
 def parse_sim_options(text: str) -> dict[str, str]:
@@ -92,6 +96,15 @@ def parse_sim_options(text: str) -> dict[str, str]:
 
 
 def _open_sim(options: str, realtime: bool | None) -> Source:
+    from teleview.sim.config import SimConfigError
+
+    try:
+        return _build_sim(options, realtime)
+    except SimConfigError as exc:
+        raise SourceSpecError(f"sim:{options}: {exc}") from None
+
+
+def _build_sim(options: str, realtime: bool | None) -> Source:
     from teleview.sim import SimConfig, SimSource
 
     opts = parse_sim_options(options)
@@ -133,6 +146,8 @@ def _open_sim(options: str, realtime: bool | None) -> Source:
     if "boom" in opts and not _bool("boom", opts["boom"]):
         cfg = dataclasses.replace(cfg, boom=None)
     duration = _number("duration", opts["duration"], float) if "duration" in opts else None
+    if duration is not None and duration < 0:
+        raise SourceSpecError(f"sim option duration={opts['duration']!r}: expected seconds >= 0")
     rt = _bool("realtime", opts["realtime"]) if "realtime" in opts else bool(realtime)
     return SimSource(cfg, duration_s=duration, realtime=rt)
 
