@@ -70,11 +70,13 @@ class RunningServer:
 class RunningConsole(RunningServer):
     """The operator console for ``source`` (real engine, real encoders), on any free port."""
 
-    def __init__(self, source, host="127.0.0.1", token=None, producer=None, view_rate_hz=10.0):
+    def __init__(
+        self, source, host="127.0.0.1", token=None, producer=None, view_rate_hz=10.0, allow_hosts=()
+    ):
         engine = ConsoleEngine(
             source, producer or make_producer(source.rig), on_chunk=None, view_rate_hz=view_rate_hz
         )
-        super().__init__(ConsoleServer(engine, host, 0, token))
+        super().__init__(ConsoleServer(engine, host, 0, token, allow_hosts))
 
 
 @contextlib.contextmanager

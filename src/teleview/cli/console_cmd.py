@@ -13,6 +13,17 @@ def register(app: typer.Typer) -> None:
     app.command("console")(console)
 
 
+def allow_host_option():
+    """``--allow-host NAME`` (repeatable), shared by every command that serves a page."""
+    return typer.Option(
+        None,
+        "--allow-host",
+        metavar="NAME",
+        help="A host name the page may be opened at besides the bind address and localhost (a DNS name of this "
+        "machine, a proxy in front of it); repeat for several. Requests for any other name are refused.",
+    )
+
+
 def console(
     source: str = typer.Option(
         "sim", "--source", "-s", help="What to show: sim, kitti:PATH, a .mcap recording, gst:<description>."
@@ -22,6 +33,7 @@ def console(
     token: str = typer.Option(
         None, help="Access token for non-loopback binds (default: generated and printed)."
     ),
+    allow_host: list[str] = allow_host_option(),
     view_rate_hz: float = typer.Option(
         0.0,
         "--view-rate",
@@ -62,6 +74,7 @@ def console(
         host=host,
         port=port,
         token=token,
+        allow_hosts=tuple(allow_host or ()),
         view_rate_hz=view_rate_hz,
         duration_s=duration_s,
         on_url=lambda url: typer.echo(f"teleview console at {url}  (Ctrl-C to stop)"),

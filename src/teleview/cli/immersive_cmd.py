@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from teleview.cli.console_cmd import allow_host_option
+
 
 def register(app: typer.Typer) -> None:
     app.command("immersive")(immersive)
@@ -24,6 +26,7 @@ def immersive(
     token: str = typer.Option(
         None, help="Access token for non-loopback binds (default: generated and printed)."
     ),
+    allow_host: list[str] = allow_host_option(),
     seed: int = typer.Option(0, help="Seed of the target layout and order."),
     targets: int = typer.Option(5, min=1, help="Targets to touch per attempt."),
     width: int = typer.Option(480, min=64, help="Per-eye image width, px."),
@@ -53,6 +56,7 @@ def immersive(
         port=port,
         token=token,
         targets=targets,
+        allow_hosts=tuple(allow_host or ()),
     )
     snap = serve_immersive(
         server, duration_s, on_url=lambda url: typer.echo(f"teleview immersive at {url}  (Ctrl-C to stop)")
@@ -72,6 +76,7 @@ def qoe_run(
     host: str = typer.Option("127.0.0.1", help="Bind address. Anything but loopback requires a token."),
     port: int = typer.Option(8090, help="TCP port."),
     token: str = typer.Option(None, help="Access token for non-loopback binds (default: generated)."),
+    allow_host: list[str] = allow_host_option(),
     seed: int = typer.Option(0, help="Seed of the target layout."),
     targets: int = typer.Option(5, min=1, help="Targets per attempt."),
 ) -> None:
@@ -96,7 +101,15 @@ def qoe_run(
         raise typer.Exit(1) from None
     if not is_loopback(host) and not token:
         token = make_token()
-    server = make_immersive(seed=seed, host=host, port=port, token=token, targets=targets, session=session)
+    server = make_immersive(
+        seed=seed,
+        host=host,
+        port=port,
+        token=token,
+        targets=targets,
+        session=session,
+        allow_hosts=tuple(allow_host or ()),
+    )
     snap = serve_immersive(
         server, on_url=lambda url: typer.echo(f"study session for {participant} at {url}  (Ctrl-C to stop)")
     )

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from aiohttp import web
 
-from teleview.immersive.control import TaskControlError, parse_task_control
+from teleview.immersive.control import CONTROL_TYPES, TaskControlError, parse_task_control
 from teleview.immersive.remote import RemoteTask, TaskSource
 
 from .engine import ConsoleEngine
@@ -65,15 +65,24 @@ class ImmersiveServer(ConsoleServer):
     are laid out for the stereo stream's own size."""
 
     low_tier_allowed = False
+    control_types = CONTROL_TYPES
+    parse_errors = (TaskControlError,)
     # the page renders every display frame in WebGL (software GL without a GPU): its acks wait for that, so it
     # skips only once its backlog is older than a few of its own display frames
     backlog_s = 0.5
     key_backlog_s = 1.0
 
     def __init__(
-        self, engine: ConsoleEngine, task: RemoteTask, host="127.0.0.1", port=8090, token=None, session=None
+        self,
+        engine: ConsoleEngine,
+        task: RemoteTask,
+        host="127.0.0.1",
+        port=8090,
+        token=None,
+        session=None,
+        allow_hosts: tuple[str, ...] = (),
     ):
-        super().__init__(engine, host, port, token)
+        super().__init__(engine, host, port, token, allow_hosts)
         self.task = task
         #: a StudySession in study mode (``teleview qoe run``), else None
         self.session = session
@@ -132,20 +141,22 @@ class ImmersiveServer(ConsoleServer):
             else:
                 s.answer(ctl.body["kind"], ctl.body["values"])
         except SessionError as exc:
-            self.control_errors += 1
-            self.last_error = str(exc)
-            await client.ws.send_str(json.dumps({"type": "error", "message": str(exc)}))
+            await self._reject(client, "study", str(exc))
             return
         self._study_step()
 
-    async def _control(self, client, text: str) -> None:
-        try:
-            ctl = parse_task_control(text)
-        except TaskControlError as exc:
-            self.control_errors += 1
-            self.last_error = str(exc)
-            await client.ws.send_str(json.dumps({"type": "error", "message": str(exc)}))
-            return
+    def _parse(self, text: str):
+        return parse_task_control(text)
+
+    async def _reject(self, client, reason: str, message: str) -> None:
+        self.last_error = message
+        await super()._reject(client, reason, message)
+
+    def _controller_changed(self) -> None:
+        """A new page (or none) is in control: the vehicle stops and the next page's sequence numbers start over."""
+        self.task.new_controller()
+
+    async def _control(self, client, ctl) -> None:
         self.control_accepted[ctl.type] += 1
         if ctl.type == "drive":
             self.task.drive(ctl.body["seq"], ctl.body["throttle"], ctl.body["steer"])
@@ -215,12 +226,13 @@ def make_immersive(
     targets: int = 5,
     wake_on_input: bool = True,
     session=None,
+    allow_hosts: tuple[str, ...] = (),
 ) -> ImmersiveServer:
     """The task, its source, a console engine encoding the two eyes, and the server (not started)."""
     task = RemoteTask(seed=seed, width=width, height=height, targets=targets)
     source = TaskSource(task, rate_hz=rate_hz, wake_on_input=wake_on_input)
     engine = ConsoleEngine(source, _NoViews(), on_chunk=None, view_rate_hz=0, bitrate_kbit_s=bitrate_kbit_s)
-    return ImmersiveServer(engine, task, host, port, token, session)
+    return ImmersiveServer(engine, task, host, port, token, session, allow_hosts)
 
 
 def serve_immersive(server: ImmersiveServer, duration_s: float = 0.0, on_url=print) -> dict:

@@ -12,17 +12,20 @@ Server to page, binary: one encoded video access unit, a 24-byte little-endian h
 Server to page, text JSON: ``hello`` (streams, augmentations, novel views), ``stats`` (per-stage timing, rates,
 drops, latency), ``pong`` (clock sync), ``error`` (a rejected control message, with the reason).
 
-Page to server, text JSON control messages, each validated by :func:`parse_control`, and flow-control acks,
+Page to server, text JSON control messages, each validated by :func:`parse_control` (bounded before it is parsed:
+size, nesting, number length, see :func:`teleview.untrusted.loads_bounded`); ``{"type": "take_control"}`` (this
+page takes control from the page that held it); and flow-control acks,
 ``{"type": "ack", "bytes": N}`` with N the binary message bytes the page has received so far (:func:`parse_ack`):
 the server sends a page that falls behind only what it can take (each stream skips to its next key frame).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import struct
 from dataclasses import dataclass
+
+from teleview.untrusted import UntrustedInputError, loads_bounded, shown
 
 __all__ = [
     "HEADER",
@@ -78,9 +81,9 @@ class Control:
 def _number(body: dict, key: str, lo: float, hi: float) -> float:
     val = body.get(key, 0.0)
     if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
-        raise ControlError(f"field {key!r} must be a finite number, got {val!r}")
+        raise ControlError(f"field {shown(key)} must be a finite number, got {shown(val)}")
     if not lo <= val <= hi:
-        raise ControlError(f"field {key!r} must lie in [{lo}, {hi}], got {val}")
+        raise ControlError(f"field {shown(key)} must lie in [{lo}, {hi}], got {val}")
     return float(val)
 
 
@@ -88,8 +91,8 @@ def parse_ack(text: str) -> int | None:
     """The byte count of a flow-control ack ``{"type": "ack", "bytes": N}`` (N a non-negative integer below 2**53);
     None for anything else (which is then validated as a control message)."""
     try:
-        msg = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, ValueError):
+        msg = loads_bounded(text, 64)
+    except UntrustedInputError:
         return None
     if not isinstance(msg, dict) or msg.keys() != {"type", "bytes"} or msg["type"] != "ack":
         return None
@@ -101,35 +104,39 @@ def parse_ack(text: str) -> int | None:
 
 def parse_control(text: str | bytes, augmentations: set[str], novel_views: set[str]) -> Control:
     """Validate one control message. Raises ControlError naming the field and what was expected."""
-    if len(text) > MAX_CONTROL_BYTES:
-        raise ControlError(f"control message of {len(text)} bytes exceeds {MAX_CONTROL_BYTES}")
     try:
-        msg = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ControlError(f"control message is not JSON: {exc}") from None
+        msg = loads_bounded(text, MAX_CONTROL_BYTES)
+    except UntrustedInputError as exc:
+        raise ControlError(f"control message rejected: {exc}") from None
     if not isinstance(msg, dict):
         raise ControlError("control message must be a JSON object")
     kind = msg.get("type")
+    if kind == "take_control":
+        if set(msg) != {"type"}:
+            raise ControlError(f"unknown fields {shown(sorted(set(msg) - {'type'}))} in take_control")
+        return Control("take_control", {})
     if kind == "toggle":
         name = msg.get("augmentation")
         if name not in augmentations:
-            raise ControlError(f"field 'augmentation' must be one of {sorted(augmentations)}, got {name!r}")
+            raise ControlError(
+                f"field 'augmentation' must be one of {sorted(augmentations)}, got {shown(name)}"
+            )
         if not isinstance(msg.get("enabled"), bool):
-            raise ControlError(f"field 'enabled' must be true or false, got {msg.get('enabled')!r}")
+            raise ControlError(f"field 'enabled' must be true or false, got {shown(msg.get('enabled'))}")
         return Control("toggle", {"augmentation": name, "enabled": msg["enabled"]})
     if kind == "novel_pose":
         view = msg.get("view")
         if view not in novel_views:
-            raise ControlError(f"field 'view' must be one of {sorted(novel_views)}, got {view!r}")
+            raise ControlError(f"field 'view' must be one of {sorted(novel_views)}, got {shown(view)}")
         unknown = set(msg) - {"type", "view", *NOVEL_POSE_LIMITS}
         if unknown:
-            raise ControlError(f"unknown fields {sorted(unknown)} in novel_pose")
+            raise ControlError(f"unknown fields {shown(sorted(unknown))} in novel_pose")
         body = {k: _number(msg, k, lo, hi) for k, (lo, hi) in NOVEL_POSE_LIMITS.items()}
         return Control("novel_pose", {"view": view, **body})
     if kind == "ping":
         t = msg.get("client_ms")
         if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
-            raise ControlError(f"field 'client_ms' must be a finite number, got {t!r}")
+            raise ControlError(f"field 'client_ms' must be a finite number, got {shown(t)}")
         return Control("ping", {"client_ms": float(t)})
     if kind == "latency_report":
         streams = msg.get("streams")
@@ -143,7 +150,11 @@ def parse_control(text: str | bytes, augmentations: set[str], novel_views: set[s
                 or not isinstance(val, int | float)
                 or not math.isfinite(val)
             ):
-                raise ControlError(f"latency of stream {name!r} must be a finite number, got {val!r}")
+                raise ControlError(
+                    f"latency of stream {shown(name)} must be a finite number, got {shown(val)}"
+                )
             out[name] = float(val)
         return Control("latency_report", {"streams": out})
-    raise ControlError(f"field 'type' must be one of toggle, novel_pose, ping, latency_report; got {kind!r}")
+    raise ControlError(
+        f"field 'type' must be one of toggle, novel_pose, ping, latency_report, take_control; got {shown(kind)}"
+    )

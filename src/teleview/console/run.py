@@ -62,18 +62,20 @@ def serve(
     duration_s: float = 0.0,
     on_url=print,
     on_tick=None,
+    allow_hosts: tuple[str, ...] = (),
 ) -> dict:
     """Serve ``source`` at http://host:port until Ctrl-C (or ``duration_s``); returns the final stats.
     ``view_rate_hz`` 0: the derived views follow the primary camera's frames (as fast as they can be made).
 
-    ``on_url(url)`` is called once the server listens; ``on_tick(snapshot)`` four times a second."""
+    ``on_url(url)`` is called once the server listens; ``on_tick(snapshot)`` four times a second. ``allow_hosts``:
+    host names the page may be opened at besides the bind address and localhost."""
     if not is_loopback(host) and not token:
         token = make_token()
     tune_allocator()
     engine = ConsoleEngine(
         source, make_producer(source.rig), on_chunk=lambda *_: None, view_rate_hz=view_rate_hz
     )
-    server = ConsoleServer(engine, host, port, token)
+    server = ConsoleServer(engine, host, port, token, allow_hosts)
 
     return run_server(server, duration_s=duration_s, on_url=on_url, on_tick=on_tick)
 

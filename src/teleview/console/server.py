@@ -1,7 +1,13 @@
 """The console's web server (aiohttp): the page, its static files, one WebSocket per page, a stats endpoint.
 
-Binds 127.0.0.1 by default. Any other address requires a token on every HTTP and WebSocket request (see
+Binds 127.0.0.1 by default. Every HTTP request and WebSocket handshake must name an allowed Host and, when it
+carries an Origin, come from this server's own page; any bind beyond loopback also requires a token (see
 :mod:`teleview.console.security`). Static files are served only from the package's own ``static`` folder.
+
+Each WebSocket is a session the server issued (its id in ``hello``). One session at a time is in control: the
+first page to connect, or the page that sent ``{"type": "take_control"}`` last (the page that lost control is
+told, ``{"type": "control", ...}``). Messages that change the site from any other page are rejected. Every
+rejected request or message is counted by reason (``rejected`` in the stats) and answered, never a traceback.
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ import asyncio
 import collections
 import json
 import logging
+import secrets
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +27,7 @@ from teleview.transport.h264_encoder import EncodedChunk
 
 from .engine import ConsoleEngine
 from .protocol import ControlError, pack_chunk, parse_ack, parse_control
-from .security import COOKIE, is_loopback, token_matches
+from .security import COOKIE, AccessPolicy, is_loopback, token_matches
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +42,8 @@ CONTENT_TYPES = {
     ".ico": "image/x-icon",
 }
 CLIENT_QUEUE = 12
+#: the largest WebSocket message a page may send; a larger one closes its connection (counted)
+MAX_WS_MESSAGE = 1 << 16
 #: a page whose oldest unacknowledged chunk is older than this is behind: its streams skip to their next key frame
 BACKLOG_S = 0.15
 #: ... and a key frame waits while the backlog is older than this, or larger than BACKLOG_BYTES
@@ -61,6 +70,8 @@ class _Client:
     ack gets everything, bounded only by ``queue``."""
 
     ws: web.WebSocketResponse
+    #: the session id the server issued this page (in its ``hello``)
+    session: str = field(default_factory=lambda: secrets.token_hex(8))
     queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(maxsize=CLIENT_QUEUE))
     #: streams that lost a chunk: wait for their next key frame before sending more
     waiting_key: set[str] = field(default_factory=set)
@@ -113,9 +124,18 @@ class ConsoleServer:
     #: how old a page's unacknowledged backlog may grow before its streams skip, and before key frames wait (s)
     backlog_s = BACKLOG_S
     key_backlog_s = KEY_BACKLOG_S
+    #: message types that change the site: accepted only from the page in control
+    control_types = frozenset({"toggle", "novel_pose"})
+    #: what the message parser raises for a malformed message
+    parse_errors: tuple[type[Exception], ...] = (ControlError,)
 
     def __init__(
-        self, engine: ConsoleEngine, host: str = "127.0.0.1", port: int = 8080, token: str | None = None
+        self,
+        engine: ConsoleEngine,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        token: str | None = None,
+        allow_hosts: tuple[str, ...] = (),
     ):
         if not is_loopback(host) and not token:
             raise ValueError(
@@ -123,12 +143,17 @@ class ConsoleServer:
             )
         self.engine = engine
         self.host, self.port, self.token = host, port, token
+        self.policy = AccessPolicy(host, port, tuple(allow_hosts))
         self.clients: set[_Client] = set()
+        #: the page in control (None: nobody; the next page to connect or take over gets it)
+        self.controller: _Client | None = None
         self.stream_names = list(engine.stats)
+        #: rejected WebSocket messages (all reasons) and, by reason, every rejected request or message
         self.control_errors = 0
+        self.rejected: collections.Counter = collections.Counter()
         self.loop: asyncio.AbstractEventLoop | None = None
         self._seq: dict[str, int] = {n: 0 for n in self.stream_names}
-        self.app = web.Application(middlewares=[self._auth])
+        self.app = web.Application(middlewares=[self._guard, self._auth])
         self.app.router.add_get("/", self._index)
         self.app.router.add_get("/ws", self._ws)
         self.app.router.add_get("/api/stats", self._stats)
@@ -140,6 +165,27 @@ class ConsoleServer:
         engine.on_stream_change = self._stream_changed_threadsafe
 
     # -- security ---------------------------------------------------------------------------------------------
+    def _refuse(self, reason: str, status: int, text: str) -> web.Response:
+        self.rejected[reason] += 1
+        log.info("refused a request: %s", text)
+        return web.Response(status=status, text=f"{status}: {text}\n")
+
+    @web.middleware
+    async def _guard(self, request: web.Request, handler):
+        """Host, Origin and malformed paths, before the token and before any handler."""
+        headers = request.headers
+        if len(headers.getall("Host", [])) > 1 or len(headers.getall("Origin", [])) > 1:
+            return self._refuse("malformed", 400, "repeated Host or Origin header")
+        why = self.policy.check_host(headers.get("Host"))
+        if why is not None:
+            return self._refuse("host", 400 if "malformed" in why or "no Host" in why else 403, why)
+        why = self.policy.check_origin(headers.get("Origin"))
+        if why is not None:
+            return self._refuse("origin", 403, why)
+        if any(ord(c) < 0x20 or c == "\x7f" for c in request.path):
+            return self._refuse("malformed", 400, "control characters in the path")
+        return await handler(request)
+
     @web.middleware
     async def _auth(self, request: web.Request, handler):
         if self.token is None:
@@ -150,9 +196,7 @@ class ConsoleServer:
             given = given or header[7:]
         given = given or request.cookies.get(COOKIE)
         if not token_matches(self.token, given):
-            return web.Response(
-                status=401, text="401: a valid token is required (?token=... as printed at start)\n"
-            )
+            return self._refuse("token", 401, "a valid token is required (?token=... as printed at start)")
         response = await handler(request)
         if request.query.get("token") and isinstance(response, web.Response | web.FileResponse):
             response.set_cookie(COOKIE, self.token, httponly=True, samesite="Strict")
@@ -184,6 +228,8 @@ class ConsoleServer:
         now = time.monotonic()
         snap["pages"] = [c.flow(now) for c in list(self.clients)]
         snap["control_errors"] = self.control_errors
+        snap["rejected"] = dict(self.rejected)
+        snap["controlled"] = self.controller is not None
         snap["server_ns"] = time.time_ns()
         return snap
 
@@ -199,28 +245,84 @@ class ConsoleServer:
         }
 
     async def _ws(self, request: web.Request) -> web.WebSocketResponse:
-        ws = web.WebSocketResponse(heartbeat=20, max_msg_size=1 << 16)
+        ws = web.WebSocketResponse(heartbeat=20, max_msg_size=MAX_WS_MESSAGE)
         await ws.prepare(request)
         client = _Client(ws, waiting_key=set(self.stream_names))
         self.clients.add(client)
         self.engine.request_key_frame()
         sender = asyncio.create_task(self._send_loop(client))
         try:
-            await ws.send_str(json.dumps(self._hello()))
+            if self.controller is None:
+                self._set_controller(client)
+            hello = self._hello()
+            hello["session"] = client.session
+            hello["control"] = self._control_state(client)
+            await ws.send_str(json.dumps(hello))
             async for msg in ws:
                 if msg.type == WSMsgType.TEXT:
-                    if not self._ack(client, msg.data):
-                        await self._control(client, msg.data)
+                    await self._message(client, msg.data)
                 elif msg.type == WSMsgType.BINARY:
+                    await self._reject(client, "binary", "binary messages are not accepted")
+                elif msg.type == WSMsgType.ERROR:  # too large, or not a WebSocket frame: the socket closes
                     self.control_errors += 1
-                    await ws.send_str(
-                        json.dumps({"type": "error", "message": "binary messages are not accepted"})
-                    )
+                    self.rejected["protocol"] += 1
+                    log.info("closed a page's socket: %s", ws.exception())
         finally:
             self.clients.discard(client)
             self.engine.low_tier = any(c.tier == 1 for c in self.clients)
             sender.cancel()
+            if client is self.controller:
+                self._set_controller(None)
         return ws
+
+    # -- sessions and control -----------------------------------------------------------------------------------
+    def _control_state(self, client: _Client) -> dict:
+        return {"you": client is self.controller, "held": self.controller is not None}
+
+    def _set_controller(self, client: _Client | None) -> None:
+        """Give control to ``client`` (None: nobody) and tell every other page."""
+        previous, self.controller = self.controller, client
+        self._controller_changed()
+        for other in list(self.clients):
+            if other is client:
+                continue
+            body = {"type": "control", **self._control_state(other), "taken": other is previous}
+            if not other.queue.full():
+                other.queue.put_nowait(json.dumps(body))
+
+    def _controller_changed(self) -> None:
+        """Called whenever control changes hands (subclasses reset what the last controller held)."""
+
+    async def _reject(self, client: _Client, reason: str, message: str) -> None:
+        self.control_errors += 1
+        self.rejected[reason] += 1
+        await client.ws.send_str(json.dumps({"type": "error", "reason": reason, "message": message}))
+
+    def _parse(self, text: str):
+        p = self.engine.producer
+        return parse_control(text, set(p.augmentations), set(p.novel_views))
+
+    async def _message(self, client: _Client, text: str) -> None:
+        """One text message from a page: an ack, a take-over, or a control message (validated, and accepted
+        only from the page in control when it changes the site)."""
+        if self._ack(client, text):
+            return
+        try:
+            ctl = self._parse(text)
+        except self.parse_errors as exc:
+            await self._reject(client, "malformed", str(exc))
+            return
+        if ctl.type == "take_control":
+            if client is not self.controller:
+                self._set_controller(client)
+            await client.ws.send_str(json.dumps({"type": "control", **self._control_state(client)}))
+            return
+        if ctl.type in self.control_types and client is not self.controller:
+            await self._reject(
+                client, "not_in_control", "another page is in control: take control to change anything"
+            )
+            return
+        await self._control(client, ctl)
 
     def _ack(self, client: _Client, text: str) -> bool:
         """Take a flow-control ack (``{"type": "ack", "bytes": N}``, N the binary bytes the page has received);
@@ -239,14 +341,9 @@ class ConsoleServer:
                     self.engine.request_key_frame(stream, client.tier)
         return True
 
-    async def _control(self, client: _Client, text: str) -> None:
+    async def _control(self, client: _Client, ctl) -> None:
+        """Apply one validated control message."""
         p = self.engine.producer
-        try:
-            ctl = parse_control(text, set(p.augmentations), set(p.novel_views))
-        except ControlError as exc:
-            self.control_errors += 1
-            await client.ws.send_str(json.dumps({"type": "error", "message": str(exc)}))
-            return
         if ctl.type == "toggle":
             p.set_augmentation(ctl.body["augmentation"], ctl.body["enabled"])
             await client.ws.send_str(json.dumps({"type": "ack", "augmentations": dict(p.augmentations)}))
@@ -390,6 +487,7 @@ class ConsoleServer:
         await site.start()
         if self.port == 0:
             self.port = self._runner.addresses[0][1]
+        self.policy.port = self.port
         self._stats_task = asyncio.create_task(self._stats_loop())
         self.engine.start()
         host = f"[{self.host}]" if ":" in self.host else self.host

@@ -125,6 +125,14 @@ class RemoteTask:
             self.wake.set()  # a new input: render the next frame now, not at the next tick
         return True
 
+    def new_controller(self) -> None:
+        """Control changed hands: drop the held command (the vehicle stops) and accept any sequence number again,
+        so a reloaded page, starting at 1, drives at once."""
+        with self._lock:
+            self._command_seq = -1
+            self._command = (0.0, 0.0)
+        self.wake.set()
+
     def presented(self, frame_id: int) -> None:
         """The page drew frame ``frame_id``: the source may render the next one (see :meth:`wait_for_page`)."""
         with self._acked:

@@ -163,7 +163,8 @@ function renderStats(st) {
   $("drops").textContent = String(drops);
   $("stages").querySelector("tbody").innerHTML = Object.entries(st.stages_ms)
     .map(([k, v]) => `<tr><td>${k.replace(/_ms$/, "").replace(/_/g, " ")}</td><td>${v.toFixed(2)} ms</td></tr>`).join("");
-  $("health").textContent = `lidar scans ${st.scans} · bad samples ${st.bad_samples} · clients ${st.clients}` + (st.error ? ` · ERROR ${st.error}` : "");
+  const rejected = Object.values(st.rejected || {}).reduce((a, b) => a + b, 0);
+  $("health").textContent = `lidar scans ${st.scans} · bad samples ${st.bad_samples} · clients ${st.clients} · rejected messages ${rejected}` + (st.error ? ` · ERROR ${st.error}` : "");
   showFlow(st.client || null);
 }
 
@@ -177,6 +178,16 @@ function showFlow(flow) {
   el.hidden = !degraded;
   if (degraded) el.textContent = (flow.tier ? "degraded: reduced size and quality, " : "degraded: ") +
     `this browser or its link cannot take every frame; skipping to key frames (${flow.skipped + local} skipped, backlog ${flow.backlog_ms.toFixed(0)} ms)`;
+}
+
+// One page at a time is in control (the server decides); the others watch and may take over.
+function showControl(c) {
+  state.control = c;
+  const el = $("control");
+  el.hidden = c.you;
+  $("control-text").textContent = c.you ? "" : c.taken ? "Another page took control; this page is watching."
+    : c.held ? "Another page is in control; this page is watching." : "Nobody is in control.";
+  for (const input of $("toggles").querySelectorAll("input")) input.disabled = !c.you;
 }
 
 function ack(force) {
@@ -206,7 +217,7 @@ function attachDrag(s) {
   const push = () => {
     if (pending) return;
     pending = true;
-    setTimeout(() => { pending = false; send({ type: "novel_pose", view: s.info.name, ...pose }); }, 50);
+    setTimeout(() => { pending = false; if (!state.control || state.control.you) send({ type: "novel_pose", view: s.info.name, ...pose }); }, 50);
   };
   s.canvas.addEventListener("pointerdown", (e) => { last = [e.clientX, e.clientY]; s.canvas.setPointerCapture(e.pointerId); });
   s.canvas.addEventListener("pointerup", () => { last = null; });
@@ -264,6 +275,7 @@ function connect() {
       state.streams = msg.streams.map(makeTile);
       state.byName = Object.fromEntries(state.streams.map((s) => [s.info.name, s]));
       buildControls(msg);
+      showControl(msg.control || { you: true, held: true });
     } else if (msg.type === "tier") {  // the server moved this page to the full (0) or low (1) tier: new decoders at the next key frames
       state.tier = msg.tier;
       for (const s of state.streams) {
@@ -280,6 +292,8 @@ function connect() {
         taken(s, s.pending.length);
         s.decoder = null; s.haveKey = false;
       }
+    } else if (msg.type === "control") {
+      showControl(msg);
     } else if (msg.type === "stats") {
       renderStats(msg);
     } else if (msg.type === "pong") {
@@ -302,7 +316,10 @@ window.teleview = {
   // every presented frame since the last call: stream -> [[wall ms, capture->glass ms], ...]
   drain: () => Object.fromEntries(state.streams.map((s) => { const l = s.log; s.log = []; return [s.info.name, l]; })),
   flow: () => state.flow,
+  control: () => state.control,
+  takeControl: () => send({ type: "take_control" }),
 };
+$("take-control").addEventListener("click", () => send({ type: "take_control" }));
 
 connect();
 requestAnimationFrame(animate);

@@ -499,8 +499,19 @@ function sendDrive() {
   if (wasStill && (cmd[0] || cmd[1]) && !state.pendingInput) {
     state.pendingInput = { seq: state.seq, t: performance.now(), vehicle: state.shown ? state.shown.vehicle : null };
   }
-  send({ type: "drive", seq: state.seq, throttle: cmd[0], steer: cmd[1] });
+  if (inControl()) send({ type: "drive", seq: state.seq, throttle: cmd[0], steer: cmd[1] });
 }
+// One page at a time is in control (the server decides); the others watch and may take over.
+function inControl() { return !state.control || state.control.you; }
+function showControl(c) {
+  state.control = c;
+  $("control").hidden = c.you;
+  $("control-text").textContent = c.you ? "" : c.taken ? "Another page took control; this page is watching."
+    : c.held ? "Another page is in control; this page is watching." : "Nobody is in control.";
+  $("viewpoint").disabled = $("augmentation").disabled = !c.you;
+  if (c.you) { state.seq = 0; setViewpoint(state.viewpoint); setAugmentation(state.augmentation); }
+}
+$("take-control").addEventListener("click", () => send({ type: "take_control" }));
 window.addEventListener("keydown", (e) => {
   const k = e.key.toLowerCase();
   if (!(k in DRIVE_KEYS) || e.target.tagName === "SELECT") return;
@@ -525,8 +536,8 @@ canvas.addEventListener("pointermove", (e) => {
 function send(obj) { if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(obj)); }
 function ping() { send({ type: "ping", client_ms: performance.timeOrigin + performance.now() }); }
 
-function setViewpoint(name) { state.viewpoint = name; $("viewpoint").value = name; send({ type: "viewpoint", name }); }
-function setAugmentation(name) { state.augmentation = name; $("augmentation").value = name; send({ type: "augmentation", name }); if (state.shown) applyFrameState(state.shown); }
+function setViewpoint(name) { state.viewpoint = name; $("viewpoint").value = name; if (inControl()) send({ type: "viewpoint", name }); }
+function setAugmentation(name) { state.augmentation = name; $("augmentation").value = name; if (inControl()) send({ type: "augmentation", name }); if (state.shown) applyFrameState(state.shown); }
 function setMode(name) { state.mode = name; $("mode").value = name; state.dirty = true; }
 $("viewpoint").addEventListener("change", (e) => { setViewpoint(e.target.value); e.target.blur(); });
 $("augmentation").addEventListener("change", (e) => { setAugmentation(e.target.value); e.target.blur(); });
@@ -562,6 +573,7 @@ function connect() {
     if (typeof ev.data !== "string") { state.rxBytes += ev.data.byteLength; onChunk(ev.data); ack(false); return; }
     const msg = JSON.parse(ev.data);
     if (msg.type === "hello") { onHello(msg); if (msg.study) showStudy(msg.study); }
+    else if (msg.type === "control") showControl(msg);
     else if (msg.type === "study_step") showStudy(msg);
     else if (msg.type === "frame") {
       state.frameStates.set(msg.capture_us, msg);
@@ -609,8 +621,7 @@ function onHello(msg) {
   }
   state.video.haveKey = false;
   state.stereoIndex = msg.streams.findIndex((s) => s.name === "stereo");
-  setViewpoint(state.viewpoint); // (re)connected: tell the server what this page shows
-  setAugmentation(state.augmentation);
+  showControl(msg.control || { you: true, held: true }); // in control: tell the server what this page shows
 }
 
 // -- study mode (teleview qoe run): attempts and questionnaires, driven by the server's steps -----------------------
@@ -669,7 +680,9 @@ window.immersive = {
     anchors: state.shown && state.shown.anchors, video_latency_ms: median(state.videoLatency),
     control_latency_ms: [...state.controlLatency], frame_ms: median(state.frameMs), render_ms: median(state.renderMs),
     arrival_ms: median(state.arrival), decoded_ms: median(state.decoded), canvas: [canvas.width, canvas.height], vehicle: state.shown && state.shown.vehicle, study: state.study,
+    control: state.control,
   }),
+  takeControl: () => send({ type: "take_control" }),
 };
 
 checkXR();
