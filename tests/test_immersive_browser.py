@@ -233,3 +233,44 @@ def test_a_study_session_in_the_page_writes_its_rows(tmp_path):
         got = rows[rows["trial"] == 1].set_index("measure")["value"]
         assert [got[q.name] for q in session.ratings] == [1 + i for i in range(len(session.ratings))]
         assert app.server.control_errors == 0
+
+
+def test_two_pages_one_in_control_and_an_explicit_take_over_the_other_page_sees():
+    """Two real pages: the second watches (its banner says so, its keys drive nothing) until it takes control;
+    then the first page shows that control was taken, and the second page's keys drive the vehicle."""
+    with RunningImmersive(width=160, height=90, rate_hz=15) as app, browser_page(VIEWPORT) as first:
+        task = app.server.task
+        first.goto(app.base + "/")
+        first.wait_for_function(
+            "window.immersive.summary().control && window.immersive.summary().control.you"
+        )
+        second = first.context.new_page()
+        second.goto(app.base + "/")
+        second.wait_for_function(
+            "window.immersive.summary().control !== undefined && window.immersive.summary().control !== null"
+        )
+        assert second.locator("#control").is_visible()
+        assert "Another page is in control" in second.locator("#control-text").inner_text()
+        assert not first.locator("#control").is_visible()
+        assert second.locator("#viewpoint").is_disabled()
+        x0 = task.state.x_m
+        second.keyboard.down("w")
+        time.sleep(0.8)
+        second.keyboard.up("w")
+        assert task.state.x_m == x0  # the watching page sent nothing that moved the vehicle
+        assert app.server.task.stale_commands == 0
+        # its keys were not even sent (the page knows it watches): nothing rejected
+        assert app.server.snapshot()["rejected"].get("not_in_control", 0) == 0, app.server.last_error
+        second.click("#take-control")
+        first.wait_for_function("window.immersive.summary().control.you === false", timeout=10_000)
+        assert first.locator("#control").is_visible()
+        assert "took control" in first.locator("#control-text").inner_text()
+        second.wait_for_function("window.immersive.summary().control.you === true", timeout=10_000)
+        assert not second.locator("#control").is_visible()
+        second.bring_to_front()
+        second.keyboard.down("w")
+        deadline = time.monotonic() + 10
+        while task.state.x_m <= x0 + 0.05 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        second.keyboard.up("w")
+        assert task.state.x_m > x0 + 0.05

@@ -319,7 +319,9 @@ class ConsoleServer:
             return
         if ctl.type in self.control_types and client is not self.controller:
             await self._reject(
-                client, "not_in_control", "another page is in control: take control to change anything"
+                client,
+                "not_in_control",
+                f"{ctl.type}: another page is in control (take control to change anything)",
             )
             return
         await self._control(client, ctl)

@@ -217,7 +217,7 @@ function attachDrag(s) {
   const push = () => {
     if (pending) return;
     pending = true;
-    setTimeout(() => { pending = false; if (!state.control || state.control.you) send({ type: "novel_pose", view: s.info.name, ...pose }); }, 50);
+    setTimeout(() => { pending = false; if (state.control && state.control.you) send({ type: "novel_pose", view: s.info.name, ...pose }); }, 50);
   };
   s.canvas.addEventListener("pointerdown", (e) => { last = [e.clientX, e.clientY]; s.canvas.setPointerCapture(e.pointerId); });
   s.canvas.addEventListener("pointerup", () => { last = null; });

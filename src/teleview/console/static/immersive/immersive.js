@@ -502,7 +502,7 @@ function sendDrive() {
   if (inControl()) send({ type: "drive", seq: state.seq, throttle: cmd[0], steer: cmd[1] });
 }
 // One page at a time is in control (the server decides); the others watch and may take over.
-function inControl() { return !state.control || state.control.you; }
+function inControl() { return !!state.control && state.control.you; }  // nothing is sent before the hello
 function showControl(c) {
   state.control = c;
   $("control").hidden = c.you;
