@@ -93,16 +93,20 @@ def node(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    final = run_node(
-        topo,
-        name,
-        source=source,
-        duration_s=duration,
-        log_path=log,
-        stages=stages,
-        stop=stop,
-        on_stats=None if quiet else _print_stats,
-    )
+    try:
+        final = run_node(
+            topo,
+            name,
+            source=source,
+            duration_s=duration,
+            log_path=log,
+            stages=stages,
+            stop=stop,
+            on_stats=None if quiet else _print_stats,
+        )
+    except TopologyError as exc:  # found while building the node (an address this machine does not have)
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
     if quiet:
         _print_stats(final)
 
@@ -117,10 +121,18 @@ def up(
     ),
     duration: float = typer.Option(None, help="Stop every node after this many seconds."),
     log_dir: Path = typer.Option(None, help="Each node writes NAME.jsonl (timings, stats) into this folder."),
-    restart: bool = typer.Option(True, help="Restart a node whose process dies."),
+    restart: bool = typer.Option(
+        True,
+        help="Restart a node whose process dies, after 0.5 s, doubling with each quick failure up to 10 s. "
+        "A failure is quick when the node dies within 10 s of its start; after 5 quick failures in a row, or at "
+        "once when a node reports a configuration error, every node is stopped and the command exits with "
+        "code 1 (2 for a configuration error), naming the node and the last line it printed.",
+    ),
 ):
-    """Start every node meant for this machine, each in its own process (receivers first), and keep them running."""
-    from teleview.transport.supervisor import Supervisor, local_hosts
+    """Start every node meant for this machine, each in its own process (receivers first), and keep them running.
+
+    A node that keeps failing is not restarted forever: see --restart."""
+    from teleview.transport.supervisor import NodeFailed, Supervisor, local_hosts
     from teleview.transport.topology import TopologyError, load_topology
 
     try:
@@ -141,7 +153,11 @@ def up(
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     typer.echo(f"starting {', '.join(names)}", err=True)
-    sup.run(stop, duration_s=duration)
+    try:
+        sup.run(stop, duration_s=duration)
+    except NodeFailed as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2 if exc.user_error else 1) from None
 
 
 def bench(

@@ -21,6 +21,7 @@ import numpy as np
 from teleview.sensors import Frame, Source
 
 from . import capture_time
+from .addresses import source_address
 from .gst import init
 from .keyframes import FeedbackSocket, force_keyframe
 from .pipelines import Codec, Link, add_capture_time_extension, sender_desc
@@ -42,6 +43,8 @@ class CameraNode:
     ``clock``: 'auto' (live if the first capture time is near the realtime clock, else replay), 'live' (send at
     once, no shift), 'replay' (pace to capture times, shift to now). ``stage_log(stage, camera, capture_ns, t_ns)``
     is called from a probe after the encoder (stage 'encoded') when given, for per-frame latency breakdowns.
+    ``bind_address``: the local address its sockets bind to (its host's address in a topology); None: the address
+    this machine sends to the receivers from (127.0.0.1 when they are on loopback).
     """
 
     def __init__(
@@ -55,6 +58,7 @@ class CameraNode:
         stage_log=None,
         metadata=None,
         processing=None,
+        bind_address: str | None = None,
     ):
         if clock not in ("auto", "live", "replay"):
             raise ValueError(f"clock must be 'auto', 'live' or 'replay', got {clock!r}")
@@ -62,6 +66,7 @@ class CameraNode:
         self.clock, self.name, self.stage_log = clock, name, stage_log
         #: a MetadataPublisher: per-frame metadata and the source's lidar scans go out with it (optional)
         self.metadata = metadata
+        self.bind_address = bind_address
         self.scans_sent = 0
         #: near-camera processing (undistort, scale) before the encoder (a processing.Processing, optional)
         self.processing = processing
@@ -254,8 +259,9 @@ class CameraNode:
         # over; GStreamer's I420 layout is packed (as OpenCV writes it) when the width is a multiple of 8
         fmt = "I420" if size[0] % 8 == 0 and size[1] % 2 == 0 else "RGB"
         self._formats[cam] = fmt
+        bind = self.bind_address or source_address(lk.host for lk in self.outputs[cam])
         desc = sender_desc(
-            self.codec, self.outputs[cam], width=size[0], height=size[1], fps=fps, raw_format=fmt
+            self.codec, self.outputs[cam], width=size[0], height=size[1], fps=fps, raw_format=fmt, bind=bind
         )
 
         def setup(pipeline):
@@ -266,6 +272,7 @@ class CameraNode:
                     f"{self.name}-{cam}",
                     lambda: force_keyframe(pipeline.get_by_name("enc")),
                     ssrc=lambda: rtp_ssrc(pipeline.get_by_name("pay")),
+                    bind_address=bind,
                 )
                 fb.attach(net)
                 self._feedback[cam] = fb

@@ -11,6 +11,7 @@ import logging
 from dataclasses import dataclass, field
 
 from . import capture_time
+from .addresses import source_address
 from .camera_node import _probe, rtp_ssrc
 from .gst import init
 from .guard import RtpGuard
@@ -50,9 +51,9 @@ class Route:
     outputs: list[tuple[Link, Transcode | None]] = field(default_factory=list)
 
 
-def route_desc(route: Route, decoder: Codec = Codec()) -> tuple[str, list[str]]:
+def route_desc(route: Route, decoder: Codec = Codec(), bind: str | None = None) -> tuple[str, list[str]]:
     """The pipeline description of one route and the names of its payloaders (branch i: ``pay{i}``, its UDP
-    sink ``net{i}``, and when it transcodes ``dec{i}`` and ``enc{i}``)."""
+    sink ``net{i}``, and when it transcodes ``dec{i}`` and ``enc{i}``); the outputs' sockets bind to ``bind``."""
     groups: dict[Transcode | None, list[Link]] = {}
     for link, tc in route.outputs:
         groups.setdefault(tc, []).append(link)
@@ -69,7 +70,7 @@ def route_desc(route: Route, decoder: Codec = Codec()) -> tuple[str, list[str]]:
             chain = f"{decoder_desc(decoder, f'dec{i}')} ! {scale}{encoder_desc(tc.codec, f'enc{i}')} ! "
         branches.append(
             f"{chain}rtph264pay name={pay} pt=96 config-interval=-1 aggregate-mode=zero-latency mtu=1200 "
-            f"! {sink_desc(links, f'net{i}')}"
+            f"! {sink_desc(links, f'net{i}', bind)}"
         )
     head = receiver_src_desc(route.input, parse=False)
     if len(branches) == 1:
@@ -85,10 +86,22 @@ def route_desc(route: Route, decoder: Codec = Codec()) -> tuple[str, list[str]]:
 
 
 class CloudNode:
-    """Run every route; ``stage_log`` gets 'cloud_in' (depayloaded) and 'cloud_out' (before each payloader)."""
+    """Run every route; ``stage_log`` gets 'cloud_in' (depayloaded) and 'cloud_out' (before each payloader).
 
-    def __init__(self, routes: list[Route], *, decoder: Codec = Codec(), name: str = "cloud", stage_log=None):
+    Each route receives on its input's address only; ``bind_address``: the local address the outputs send from (its
+    host's address in a topology; None: the address this machine sends to the subscribers from)."""
+
+    def __init__(
+        self,
+        routes: list[Route],
+        *,
+        decoder: Codec = Codec(),
+        name: str = "cloud",
+        stage_log=None,
+        bind_address: str | None = None,
+    ):
         self.routes, self.decoder, self.name, self.stage_log = list(routes), decoder, name, stage_log
+        self.bind_address = bind_address
         self._pipes: dict[str, Running] = {}
         self.receiver_dropped: dict[str, int] = {}
         self._guards: dict[str, RtpGuard] = {}
@@ -112,9 +125,10 @@ class CloudNode:
     def start(self) -> CloudNode:
         init()
         for route in self.routes:
-            desc, pays = route_desc(route, self.decoder)
+            bind = self.bind_address or source_address(lk.host for lk, _ in route.outputs)
+            desc, pays = route_desc(route, self.decoder, bind)
 
-            def setup(pipeline, pays=pays, cam=route.camera, route=route):
+            def setup(pipeline, pays=pays, cam=route.camera, route=route, bind=bind):
                 for p in pays:
                     add_capture_time_extension(pipeline, p)
                 # exact capture times on every hop: undo this hop's 1 ns truncation before re-sending
@@ -127,7 +141,10 @@ class CloudNode:
                 self._guards[cam] = RtpGuard.on(pipeline)
                 if route.input.protocol == "udp":
                     self._keyframes[cam] = KeyframeRequester(
-                        pipeline.get_by_name("depay"), self._guards[cam], f"{self.name}-{cam}"
+                        pipeline.get_by_name("depay"),
+                        self._guards[cam],
+                        f"{self.name}-{cam}",
+                        bind_address=route.input.host,
                     )
                 for i, p in enumerate(pays):
                     net = pipeline.get_by_name(f"net{i}")
@@ -138,6 +155,7 @@ class CloudNode:
                         f"{self.name}-{cam}-{i}",
                         lambda c=cam, pl=pipeline, i=i, tc=tc: self._downstream_request(c, pl, i, tc),
                         ssrc=lambda pl=pipeline, p=p: rtp_ssrc(pl.get_by_name(p)),
+                        bind_address=bind,
                     )
                     fb.attach(net)
                     self._feedback[(cam, i)] = fb

@@ -213,7 +213,10 @@ class DisplaySource(Source):
         self._guards[cam] = RtpGuard.on(pipeline)
         if self.inputs[cam].protocol == "udp":  # loss -> RTCP PLI back to the sender (SRT retransmits itself)
             self._keyframes[cam] = KeyframeRequester(
-                pipeline.get_by_name("depay"), self._guards[cam], f"display-{cam}"
+                pipeline.get_by_name("depay"),
+                self._guards[cam],
+                f"display-{cam}",
+                bind_address=self.inputs[cam].host,
             )
         pipeline.get_by_name("rxq").connect("overrun", self._on_overrun, cam)
         t = threading.Thread(

@@ -23,11 +23,11 @@ from __future__ import annotations
 import logging
 import os
 import random
-import socket
 import struct
 import threading
 import time
 
+from .addresses import udp_socket
 from .gst import init
 
 __all__ = ["FeedbackSocket", "KeyframeRequester", "pli_packet", "parse_keyframe_requests", "RtcpError"]
@@ -96,13 +96,21 @@ class FeedbackSocket:
 
     ``ssrc()`` returns the SSRC of the stream (None: not known yet, any is taken). Counts: ``received`` (requests
     naming our stream), ``honoured`` (keyframes forced), ``rate_limited``, ``foreign_ssrc``, ``malformed``.
+    ``bind_address``: the local address the socket binds to (the sender's own address; default loopback).
     """
 
-    def __init__(self, name: str, on_request, *, ssrc=None, min_interval_s: float = 0.1):
+    def __init__(
+        self,
+        name: str,
+        on_request,
+        *,
+        ssrc=None,
+        min_interval_s: float = 0.1,
+        bind_address: str = "127.0.0.1",
+    ):
         self.name, self.on_request, self._ssrc = name, on_request, ssrc
         self.min_interval_ns = int(min_interval_s * 1e9)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("0.0.0.0", 0))
+        self.sock = udp_socket(bind_address)
         self.sock.settimeout(0.2)
         self.counts = {"received": 0, "honoured": 0, "rate_limited": 0, "foreign_ssrc": 0, "malformed": 0}
         self.last_error = ""
@@ -186,10 +194,11 @@ class KeyframeRequester:
     Counts: ``sent``, ``suppressed`` (within the interval of the last one), ``no_sender`` (nothing received yet);
     ``reasons``: why requests were made ('join': the first packets of a sender, 'loss': a gap in sequence numbers
     or a frame the decoder could not decode, 'overrun': the decoder queue dropped a frame, 'downstream': a cloud
-    node's subscriber asked).
+    node's subscriber asked). ``bind_address``: the local address requests are sent from (the receiver's own, where
+    its stream arrives).
     """
 
-    def __init__(self, depay, guard, name: str, *, min_interval_s: float = 0.25):
+    def __init__(self, depay, guard, name: str, *, bind_address: str, min_interval_s: float = 0.25):
         Gst = init()
         from gi.repository import GstVideo
 
@@ -201,7 +210,7 @@ class KeyframeRequester:
         self.reasons: dict[str, int] = {}
         self._last_ns = 0
         self._lock = threading.Lock()
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock = udp_socket(bind_address)
         self._drop, self._ok = Gst.PadProbeReturn.DROP, Gst.PadProbeReturn.OK
         depay.get_static_pad("sink").add_probe(Gst.PadProbeType.EVENT_UPSTREAM, self._probe)
 

@@ -217,17 +217,18 @@ def endpoint(address: str, port: int, security: Security | None = None) -> str:
 def zenoh_config(
     *, listen: list[str] | None = None, connect: list[str] | None = None, security: Security | None = None
 ):
-    """A Zenoh peer config with explicit endpoints ('tcp/ADDR:PORT' or 'tls/...') and multicast scouting off
-    (tests and deployments address only what the topology names)."""
+    """A Zenoh peer config that opens only the sockets asked for: it listens on ``listen`` and nothing else (no
+    list: no listener at all, where Zenoh's default would listen on every interface), connects to ``connect``
+    ('tcp/ADDR:PORT' or 'tls/...'), and neither scouts by multicast nor connects to peers it hears of by gossip
+    (deployments and tests address only what the topology names)."""
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     sec = security or Security()
     keys = {
         "transport/link/tls/listen_certificate": sec.tls_cert,

@@ -11,6 +11,7 @@ import json
 import logging
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from teleview.sensors import Scan, Source
@@ -68,12 +69,24 @@ def _spec(topo: Topology, name: str):
     return topo.nodes[name]
 
 
+def _bind_address(topo: Topology, name: str) -> str:
+    from .addresses import is_local, local_addresses
+
+    host = topo.hosts[topo.nodes[name].host]
+    addr = host.bind_address
+    if not is_local(addr):
+        raise TopologyError(
+            f"{topo.path}: node {name!r} cannot listen on {addr} (host {host.name!r}): not an address of this "
+            f"machine (it has {', '.join(sorted(local_addresses()))}); run the node on that host, or, where the "
+            f'others reach it through NAT or a relay, set bind = "LOCAL ADDRESS" in [hosts.{host.name}]'
+        )
+    return addr
+
+
 def processed_rig(rig, proc):
     """The rig as the receivers see it: camera models after the camera node's undistort/scale."""
     if rig is None or not proc.active:
         return rig
-    from dataclasses import replace
-
     from teleview.rig import Rig
 
     cams = {n: replace(c, model=proc.camera_model(c.model)) for n, c in rig.cameras.items()}
@@ -91,8 +104,12 @@ def build_node(
 ):
     """The node object (CameraNode, CloudNode or DisplaySource) for node ``name``, not yet started.
     ``passthrough``: a display also hands over each camera's H.264 as it arrived (DisplaySource);
-    ``connect_wait_s``: a display says so in the log when no camera node accepted it within this time."""
+    ``connect_wait_s``: a display says so in the log when no camera node accepted it within this time.
+
+    Every socket of the node binds to its host's address (or the host's ``bind``) only; TopologyError when that
+    is not an address of this machine."""
     spec = _spec(topo, name)
+    bind = _bind_address(topo, name)
     if spec.kind == "camera":
         if source is None:
             raise ValueError(f"camera node {name!r} needs its source ({spec.source!r}) opened")
@@ -108,7 +125,7 @@ def build_node(
 
             meta = MetadataPublisher(
                 topo.name,
-                listen=[endpoint(topo.address(name), spec.metadata_port, topo.metadata_security("listener"))],
+                listen=[endpoint(bind, spec.metadata_port, topo.metadata_security("listener"))],
                 security=topo.metadata_security("listener"),
                 rig=processed_rig(getattr(source, "rig", None), proc),
             )
@@ -121,6 +138,7 @@ def build_node(
             stage_log=stage_log,
             metadata=meta,
             processing=proc,
+            bind_address=bind,
         )
     if spec.kind == "cloud":
         ins = {s.name: s for s in topo.streams_to(name)}
@@ -131,10 +149,10 @@ def build_node(
                 if s.camera == cam:
                     tc = Transcode(*s.transcode) if s.transcode else None
                     outs.append((topo.link(s), tc))
-            link_in = topo.link(s_in)
+            link_in = replace(topo.link(s_in), host=bind)
             routes.append(Route(cam, link_in, outs))
-        return CloudNode(routes, decoder=spec.codec, name=name, stage_log=stage_log)
-    inputs = {s.name: topo.link(s) for s in topo.streams_to(name)}
+        return CloudNode(routes, decoder=spec.codec, name=name, stage_log=stage_log, bind_address=bind)
+    inputs = {s.name: replace(topo.link(s), host=bind) for s in topo.streams_to(name)}
     meta = None
     if topo.metadata_endpoints():
         from .metadata import MetadataSubscriber

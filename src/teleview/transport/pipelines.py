@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .addresses import udp_socket, url_host
 from .capture_time import EXT_ID, EXT_URI, make_extension
 
 __all__ = [
@@ -154,8 +155,11 @@ def encoder_desc(codec: Codec, name: str = "enc") -> str:
     raise ValueError(f"unknown encoder {codec.encoder!r}; teleview knows {list(ENCODERS)}")
 
 
-def sink_desc(links: list[Link], name: str = "net") -> str:
-    """The network end of a sender: one RTP stream to each link (UDP fan-out in one multiudpsink)."""
+def sink_desc(links: list[Link], name: str = "net", bind: str | None = None) -> str:
+    """The network end of a sender: one RTP stream to each link (UDP fan-out in one multiudpsink).
+
+    ``bind``: the local address the sender's sockets bind to (its own host's address); each SRT caller then gets a
+    free local port on it. None: the UDP sink binds where GStreamer puts it (a node attaches its own socket)."""
     if not links:
         return "fakesink sync=false async=false"
     udp = [lk for lk in links if lk.protocol == "udp"]
@@ -163,17 +167,25 @@ def sink_desc(links: list[Link], name: str = "net") -> str:
     sinks = []
     if udp:
         clients = ",".join(f"{lk.host}:{lk.port}" for lk in udp)
-        sinks.append(f"multiudpsink name={name} clients={clients} sync=false async=false")
+        at = f" bind-address={bind}" if bind else ""
+        sinks.append(f"multiudpsink name={name} clients={clients}{at} sync=false async=false")
     for i, lk in enumerate(srt):
+        # libsrt binds a caller's local side only for a non-zero port: pick a free one on the bind address
+        at = f" localaddress={bind} localport={_free_udp_port(bind)}" if bind else ""
         sinks.append(
-            f"srtsink name={name}_srt{i} uri=srt://{lk.host}:{lk.port} mode=caller latency={lk.latency_ms} "
-            f"wait-for-connection=false sync=false async=false" + _srt_key(lk)
+            f"srtsink name={name}_srt{i} uri=srt://{url_host(lk.host)}:{lk.port} mode=caller "
+            f"latency={lk.latency_ms}{at} wait-for-connection=false sync=false async=false" + _srt_key(lk)
         )
     if len(sinks) == 1:
         return sinks[0]
     return f"tee name={name}_tee " + " ".join(
         f"{name}_tee. ! queue max-size-time=100000000 leaky=downstream ! {s}" for s in sinks
     )
+
+
+def _free_udp_port(host: str) -> int:
+    with udp_socket(host) as s:
+        return s.getsockname()[1]
 
 
 def _srt_key(lk: Link) -> str:
@@ -193,8 +205,10 @@ def sender_desc(
     fps: float,
     name: str = "src",
     raw_format: str = "RGB",
+    bind: str | None = None,
 ) -> str:
-    """appsrc (RGB or I420 frames, capture time meta) -> encoder -> RTP payloader ``pay`` -> network."""
+    """appsrc (RGB or I420 frames, capture time meta) -> encoder -> RTP payloader ``pay`` -> network (sockets on
+    ``bind``, see :func:`sink_desc`)."""
     num, den = _fraction(fps)
     if raw_format not in ("RGB", "I420"):
         raise ValueError(f"raw_format must be 'RGB' or 'I420', got {raw_format!r}")
@@ -203,13 +217,14 @@ def sender_desc(
         f"appsrc name={name} is-live=true format=time do-timestamp=false block=false max-bytes=0 "
         f"caps=video/x-raw,format={raw_format},width={width},height={height},framerate={num}/{den}{colorimetry} "
         f"! {encoder_desc(codec)} "
-        f"! rtph264pay name=pay pt=96 config-interval=-1 aggregate-mode=zero-latency mtu=1200 ! {sink_desc(links)}"
+        f"! rtph264pay name=pay pt=96 config-interval=-1 aggregate-mode=zero-latency mtu=1200 ! {sink_desc(links, bind=bind)}"
     )
 
 
 def receiver_src_desc(link: Link, name: str = "rx", *, parse: bool = True, guard: bool | None = None) -> str:
     """Network in, depayloaded H.264 out (``depay``, then ``parse`` unless ``parse=False``); the jitter buffer
-    ``jb`` counts lost packets.
+    ``jb`` counts lost packets. The socket binds to ``link.host`` only (the receiver's own address), never to every
+    interface unless that address is 0.0.0.0.
 
     ``guard``: put teleview's C RTP gate ``tvrtpguard`` (named ``guard``) in front of the jitter buffer; None: when
     it is built (``make native``). Without it :class:`.guard.RtpGuard` gates the packets from a Python pad probe."""
@@ -218,10 +233,12 @@ def receiver_src_desc(link: Link, name: str = "rx", *, parse: bool = True, guard
 
         guard = element_available("tvrtpguard")
     if link.protocol == "udp":
-        src = f'udpsrc name={name} port={link.port} buffer-size=4194304 caps="{RTP_CAPS}"'
+        src = f'udpsrc name={name} address={link.host} port={link.port} buffer-size=4194304 caps="{RTP_CAPS}"'
     elif link.protocol == "srt":
+        # a listener binds localaddress:localport (the URI's host alone is not used for the bind)
         src = (
-            f"srtsrc name={name} uri=srt://:{link.port} mode=listener latency={link.latency_ms} keep-listening=true"
+            f"srtsrc name={name} uri=srt://{url_host(link.host)}:{link.port} localaddress={link.host} "
+            f"localport={link.port} mode=listener latency={link.latency_ms} keep-listening=true"
             + _srt_key(link)
             + f' ! capsfilter caps="{RTP_CAPS}"'
         )

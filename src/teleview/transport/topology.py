@@ -5,7 +5,9 @@
 name = "one-machine"
 
 [hosts.site]                      # one table per machine (or network namespace)
-address = "127.0.0.1"
+address = "127.0.0.1"             # where the other hosts reach it; its nodes listen on this address only
+# bind = "10.0.0.5"               # optional: the local address to listen on instead, when the others reach this
+                                  # host at an address it does not hold itself (through NAT or a relay)
 
 [codecs.h264]                     # named encoder settings (pipelines.Codec fields)
 encoder = "x264enc"               # x264enc | nvh264enc | vaapih264enc | v4l2h264enc | auto
@@ -69,7 +71,7 @@ __all__ = [
 KINDS = ("camera", "cloud", "display")
 _TOP_KEYS = {"topology", "hosts", "codecs", "nodes", "streams", "metadata"}
 _META_KEYS = {"tls_cert", "tls_key", "tls_root_ca", "user", "password_env", "dictionary_file"}
-_HOST_KEYS = {"address", "netns"}
+_HOST_KEYS = {"address", "netns", "bind"}
 _NODE_KEYS = {
     "kind",
     "host",
@@ -104,8 +106,15 @@ class TopologyError(ValueError):
 @dataclass(frozen=True)
 class HostSpec:
     name: str
+    #: where the other hosts send to and connect to
     address: str
     netns: str | None = None
+    #: the local address this host's nodes bind their sockets to (None: ``address``)
+    bind: str | None = None
+
+    @property
+    def bind_address(self) -> str:
+        return self.bind or self.address
 
 
 @dataclass(frozen=True)
@@ -158,7 +167,12 @@ class Topology:
         return [s for s in self.streams if s.dst == node]
 
     def address(self, node: str) -> str:
+        """Where the other nodes reach ``node``."""
         return self.hosts[self.nodes[node].host].address
+
+    def bind_address(self, node: str) -> str:
+        """The local address the sockets of ``node`` bind to (its host's ``bind``, else its ``address``)."""
+        return self.hosts[self.nodes[node].host].bind_address
 
     def link(self, stream: StreamSpec) -> Link:
         """The network link of a stream: the receiver's address and port."""
@@ -263,7 +277,16 @@ def parse_topology(text: str, path: str = "<string>", *, check_installed: bool =
             c.fail(
                 ("hosts", hname, "address"), f"host {hname!r}: address must be an IP address, got {addr!r}"
             )
-        hosts[hname] = HostSpec(hname, addr, h.get("netns"))
+        bind = h.get("bind")
+        if bind is not None:
+            try:
+                ipaddress.ip_address(bind)
+            except (ValueError, TypeError):
+                c.fail(
+                    ("hosts", hname, "bind"),
+                    f"host {hname!r}: bind must be an IP address of that host, got {bind!r}",
+                )
+        hosts[hname] = HostSpec(hname, addr, h.get("netns"), bind)
     if not hosts:
         c.fail((), "no [hosts.NAME] table: every node needs a host with an address")
 
