@@ -128,11 +128,13 @@ def detect_images(paths, board: Board, progress: bool = False, workers: int | No
     import os
     from concurrent.futures import ThreadPoolExecutor
 
-    import cv2
+    from teleview.sensors.images import read_image
+    from teleview.sensors.types import SensorDataError
 
     def one(p: Path):
-        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if img is None:
+        try:
+            img = read_image(p, grey=True)
+        except SensorDataError:
             return "cannot read image"
         return detect_board(img, board, name=str(p))
 

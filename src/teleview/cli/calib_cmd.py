@@ -4,11 +4,12 @@ refine camera-lidar extrinsics."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import typer
 
-from teleview.cli.errors import fail
+from teleview.cli.errors import FORCE_HELP, fail
 
 calib_app = typer.Typer(
     name="calib",
@@ -43,6 +44,7 @@ def target(
     report: Path | None = typer.Option(None, "--report", help="Folder for report.md and per-camera figures."),
     rig_name: str = typer.Option("calibrated", "--rig-name", help="Name of the rig in rig.toml."),
     no_outliers: bool = typer.Option(False, "--keep-outliers", help="Do not reject outlier corners."),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Detect the board in IMAGES, calibrate all cameras jointly, write rig.toml (rig frame = first camera)."""
     import time
@@ -53,12 +55,16 @@ def target(
     from teleview.calibration.calibrate import CalibrationError, calibrate_rig, views_from_detections
     from teleview.calibration.detect import detect_images
     from teleview.calibration.targets import BoardError, load_board
+    from teleview.files import check_output
     from teleview.rig.toml_io import save_rig
 
     console = Console(width=max(Console().width, 150))
     missing = [str(p) for p in images if not p.is_file()]
     if missing:
         fail(f"image file(s) not found: {', '.join(missing[:5])}")
+    check_output(out, force=force, inputs=[*images, board])
+    if report is not None:
+        check_output(report, force=force, inputs=[*images, board, out], option="--report", folder=True)
     try:
         b = load_board(board)
     except BoardError as exc:
@@ -133,6 +139,7 @@ def assess(
         "calibrate them with pycolmap (SfM, scaled by the known dolly travel): the thesis's target-based against "
         "targetless comparison. Takes minutes.",
     ),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """The thesis's identity-constraint assessment. By default on the simulated dolly (3 cameras x 5 positions):
     calibrate the 15 views as independent cameras and with the rig constraint (and, with --targetless, by SfM),
@@ -150,12 +157,22 @@ def assess(
     from teleview.calibration.calibrate import calibrate_rig
     from teleview.calibration.models import param_names, params_from_camera
     from teleview.calibration.simulate import DollyConfig, simulate_dolly
+    from teleview.files import check_output, write_text
 
-    if noise_px < 0:
-        fail(f"--noise-px must be >= 0, got {noise_px}")
+    if not (0 <= noise_px <= 100):
+        fail(f"--noise-px must be 0 to 100 pixels, got {noise_px}")
+    if not (1 <= placements <= 1000):
+        fail(f"--placements must be 1 to 1000, got {placements}")
     console = Console()
     if (rig_path is None) != (grid_path is None):
         fail("--rig and --grid go together: a calibration and the grid its views form")
+    inputs = [rig_path, grid_path]
+    if figure is not None:
+        check_output(figure, force=force, inputs=inputs, option="--figure")
+    if json_out is not None:
+        check_output(json_out, force=force, inputs=[*inputs, figure], option="--json")
+    if targetless is not None:
+        check_output(targetless, force=force, inputs=inputs, option="--targetless", folder=True)
     if rig_path is not None:
         from teleview.calibration.assessment import load_grid
         from teleview.rig.load import load_rig
@@ -174,7 +191,7 @@ def assess(
             box_plots([a], figure)
             console.print(f"wrote {figure}")
         if json_out is not None:
-            json_out.write_text(json.dumps(a.summary(), indent=2))
+            write_text(json_out, json.dumps(a.summary(), indent=2))
         return
     cfg = DollyConfig(noise_px=noise_px, n_placements=placements)
     data = simulate_dolly(cfg)
@@ -228,14 +245,15 @@ def assess(
         box_plots(results, figure)
         console.print(f"wrote {figure}")
     if json_out is not None:
-        json_out.write_text(
+        write_text(
+            json_out,
             json.dumps(
                 {
                     "config": {"noise_px": noise_px, "placements": placements, "model": model},
                     "methods": summary,
                 },
                 indent=2,
-            )
+            ),
         )
         console.print(f"wrote {json_out}")
 
@@ -258,21 +276,28 @@ def targetless(
     work: Path = typer.Option(Path("colmap"), "--work", help="Folder for COLMAP's database and model."),
     out: Path = typer.Option(Path("rig.toml"), "--out", help="Where to write the cameras (one per image)."),
     rig_name: str = typer.Option("targetless", "--rig-name", help="Name of the rig in rig.toml."),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Targetless calibration by structure from motion (pycolmap: SIFT, exhaustive matching, incremental
     mapping; about 40 s for 15 images of 1280x800 on 2 cores). Every image gets its own camera in rig.toml,
     expressed in the first image's camera frame."""
     from teleview.calibration.assessment import load_grid
     from teleview.calibration.targetless import calibrate_targetless
+    from teleview.files import check_output
     from teleview.rig.model import CameraSpec, Rig
     from teleview.rig.toml_io import save_rig
 
+    missing = [str(p) for p in images if not p.is_file()]
+    if missing:
+        fail(f"image file(s) not found: {', '.join(missing[:5])}")
     stems = [p.stem for p in images]
     for name in known_distance[:2]:
         if name not in stems:
             fail(f"--known-distance: {name!r} is not one of the images ({', '.join(stems[:5])}...)")
-    if not known_distance[2] > 0:
-        fail(f"--known-distance: the distance must be positive metres, got {known_distance[2]}")
+    if not 0 < known_distance[2] < 1e4:
+        fail(f"--known-distance: the distance must be positive metres (below 10 km), got {known_distance[2]}")
+    check_output(out, force=force, inputs=[*images, grid_path])
+    check_output(work, force=True, inputs=[*images, grid_path, out], option="--work", folder=True)
     grid = None
     if grid_path is not None:
         try:
@@ -364,6 +389,7 @@ def lidar(
         "each end and the spread of those as cheap as the kept one, the method's repeatability on these frames "
         "(a smaller correction is no evidence of drift).",
     ),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Targetless check/refinement of camera_from_lidar: align lidar depth edges with image edges.
 
@@ -372,7 +398,6 @@ def lidar(
     offset from the kept end, and the spread over the ends."""
     import dataclasses
 
-    import cv2
     import numpy as np
 
     from teleview.calibration.lidar_camera import (
@@ -381,17 +406,24 @@ def lidar(
         profile_edge_offset,
         refine_lidar_by_edges,
     )
+    from teleview.files import check_output
     from teleview.rig.load import load_rig
     from teleview.rig.model import RigError
+    from teleview.sensors.images import read_image_rgb
+    from teleview.sensors.kitti import read_velodyne_bin
 
     if len(image) != len(scan):
         fail(f"{len(image)} --image but {len(scan)} --scan: give one image per scan")
+    if out is not None:
+        check_output(out, force=force, inputs=[rig_path, *image, *scan])
     offset: float | None = None
     if edge_offset != "profile":
         try:
             offset = float(edge_offset)
         except ValueError:
-            fail(f"--edge-offset {edge_offset!r}: give a number (0 to 1, typically) or 'profile'")
+            offset = math.nan
+        if not -1.0 <= offset <= 2.0:
+            fail(f"--edge-offset {edge_offset!r}: give a number (-1 to 2; 0 to 1, typically) or 'profile'")
     try:
         rig = load_rig(rig_path)
         cam = rig.camera(camera)
@@ -400,17 +432,10 @@ def lidar(
         fail(str(exc))
     frames = []
     for ip, sp in zip(image, scan, strict=True):
-        img = cv2.imread(str(ip))
-        if img is None:
-            fail(f"{ip}: cannot read image")
-        raw = np.fromfile(sp, dtype=np.float32)
-        if raw.size == 0 or raw.size % 4:
-            fail(
-                f"{sp}: expected float32 x y z reflectance records (size a multiple of 16 bytes), got {raw.size * 4} bytes"
-            )
-        frames.append(
-            EdgeFrame(cam, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), raw.reshape(-1, 4)[:, :3].astype(np.float64))
-        )
+        points, _ = read_velodyne_bin(sp)
+        if not len(points):
+            fail(f"{sp}: an empty scan (expected float32 x y z reflectance records)")
+        frames.append(EdgeFrame(cam, read_image_rgb(ip), points.astype(np.float64)))
     start = rig.camera_from_lidar(camera, lidar_name)
     profiled = offset is None
     try:

@@ -19,7 +19,19 @@ import typer
 from typer._click import exceptions as click_errors  # typer carries its own copy of click and its errors
 from typer.core import TyperGroup
 
-__all__ = ["CliGroup", "USER_ERRORS", "fail", "is_user_error", "one_line", "warn"]
+__all__ = [
+    "CliGroup",
+    "FORCE_HELP",
+    "USER_ERRORS",
+    "fail",
+    "is_user_error",
+    "one_line",
+    "spec_inputs",
+    "warn",
+]
+
+#: the help of every command's --force (outputs are never replaced without it; see teleview.files)
+FORCE_HELP = "Replace existing output files (an input is never written over)."
 
 #: The library's user-error classes, as (module, class). Looked up only in modules already imported: an
 #: exception of a class whose module was never imported cannot have been raised, so this costs no import.
@@ -71,7 +83,7 @@ def is_user_error(exc: BaseException) -> bool:
 def one_line(message: str) -> str:
     """``message`` folded onto one line: an indented list after a colon becomes '; '-separated items."""
     text = re.sub(r":\s*\n\s*", ": ", str(message).strip())
-    return re.sub(r"\s*\n\s*", "; ", text)
+    return re.sub(r"\s*\n\s*(?:- )?", "; ", text)
 
 
 def _describe(exc: BaseException) -> str:
@@ -94,6 +106,20 @@ def fail(message: str) -> NoReturn:
 def warn(message: str) -> None:
     """Print ``warning: message`` as one line on stderr; the command goes on."""
     typer.echo(f"warning: {one_line(message)}", err=True)
+
+
+def spec_inputs(spec: str | None) -> list[str]:
+    """The files or folders a source spec reads (an MCAP recording, a KITTI folder), to keep outputs off them."""
+    if not spec:
+        return []
+    kind, _, rest = spec.strip().partition(":")
+    if kind.lower() == "mcap":
+        return [rest]
+    if kind.lower() == "kitti":
+        return [part for part in rest.split(",calib=") if part]
+    if spec.strip().lower().endswith(".mcap"):
+        return [spec.strip()]
+    return []
 
 
 class CliGroup(TyperGroup):

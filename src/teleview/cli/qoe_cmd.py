@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.errors import fail
+from teleview.cli.errors import FORCE_HELP, fail
 
 qoe_app = typer.Typer(
     name="qoe",
@@ -21,6 +21,33 @@ def register(app: typer.Typer) -> None:
     app.add_typer(qoe_app, name="qoe")
 
 
+#: most participants a plan or a simulation is made for
+MAX_PARTICIPANTS = 100_000
+
+
+def _read_plan(plan: Path):
+    """A plan CSV as written by `teleview qoe plan`; a missing or unreadable file is a one-line error."""
+    import pandas as pd
+
+    if not plan.is_file():
+        fail(f"{plan}: plan file not found")
+    try:
+        pl = pd.read_csv(plan, dtype={"participant": str}, encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        fail(f"{plan}: not UTF-8 text (byte {exc.start}); expected a plan CSV written by `teleview qoe plan`")
+    except (pd.errors.EmptyDataError, pd.errors.ParserError) as exc:
+        fail(f"{plan}: not a plan CSV ({exc})")
+    if "participant" not in pl.columns or pl.empty:
+        fail(f"{plan}: expected a plan CSV with a participant column and one row per trial")
+    return pl
+
+
+def _participants(n: int) -> int:
+    if not 1 <= n <= MAX_PARTICIPANTS:
+        fail(f"--participants must be 1 to {MAX_PARTICIPANTS}, got {n}")
+    return n
+
+
 def _load_inputs(data: Path, study: Path | None, plan: Path | None):
     from teleview.qoe.data import QoEDataError, load_table
     from teleview.qoe.plan import StudyError, load_study
@@ -29,18 +56,17 @@ def _load_inputs(data: Path, study: Path | None, plan: Path | None):
         st = load_study(study) if study else None
     except StudyError as exc:
         fail(str(exc))
-    pl = None
-    if plan is not None:
-        import pandas as pd
-
-        if not plan.exists():
-            fail(f"{plan}: plan file not found")
-        pl = pd.read_csv(plan, dtype={"participant": str})
+    pl = _read_plan(plan) if plan is not None else None
     try:
         table = load_table(data, st, pl)
     except (QoEDataError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     return table, st
+
+
+def _ci_method(ci: str) -> None:
+    if ci not in ("t", "bootstrap"):
+        fail(f"--ci must be t or bootstrap, got {ci!r}")
 
 
 @qoe_app.command("plan")
@@ -50,13 +76,19 @@ def plan_cmd(
     out: Path = typer.Option(Path("plan.csv"), "--out", "-o", help="plan CSV to write"),
     order: str | None = typer.Option(None, help="override the study's order: random or latin_square"),
     seed: int | None = typer.Option(None, help="override the study's seed"),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Write the per-participant trial plan: training trials, then every condition in a seeded random order or a
     balanced (Williams) Latin square order."""
     import dataclasses
 
+    from teleview.files import check_output, replacing
     from teleview.qoe.plan import ORDER_SCHEMES, StudyError, load_study, make_plan
 
+    _participants(participants)
+    if seed is not None and not 0 <= seed < 2**63:
+        fail(f"--seed must be 0 to 2**63 - 1, got {seed}")
+    check_output(out, force=force, inputs=[study])
     try:
         st = load_study(study)
     except StudyError as exc:
@@ -68,7 +100,8 @@ def plan_cmd(
     if seed is not None:
         st = dataclasses.replace(st, seed=seed)
     plan = make_plan(st, participants)
-    plan.to_csv(out, index=False)
+    with replacing(out) as tmp:
+        plan.to_csv(tmp, index=False)
     n_test = int((plan["phase"] == "test").sum() / participants)
     typer.echo(
         f"{out}: {participants} participants x {n_test} test trials ({st.order} order, seed {st.seed}), "
@@ -85,19 +118,31 @@ def simulate_cmd(
     drop: float = typer.Option(1.5, help="rating units lost at the first factor's second level"),
     recovery: float = typer.Option(0.4, help="share of that loss the second factor's other levels recover"),
     seed: int = typer.Option(0),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Write synthetic study data (ratings, task metrics, SSQ) to try the tools or rehearse an analysis."""
-    import pandas as pd
 
+    import math
+
+    from teleview.files import check_output
     from teleview.qoe.data import write_table
     from teleview.qoe.plan import StudyError, load_study, make_plan
     from teleview.qoe.simulate import SimulationSettings, simulate
 
+    _participants(participants)
+    for name, v in (("--drop", drop), ("--recovery", recovery)):
+        if not (math.isfinite(v) and abs(v) <= 100):
+            fail(f"{name} must be a finite number of rating units (|x| <= 100), got {v}")
+    if not 0 <= seed < 2**63:
+        fail(f"--seed must be 0 to 2**63 - 1, got {seed}")
+    if out.suffix.lower() not in (".csv", ".parquet", ".pq"):
+        fail(f"--out {out}: expected a .csv or .parquet file name")
+    check_output(out, force=force, inputs=[study, plan])
     try:
         st = load_study(study)
     except StudyError as exc:
         fail(str(exc))
-    pl = pd.read_csv(plan, dtype={"participant": str}) if plan else make_plan(st, participants)
+    pl = _read_plan(plan) if plan else make_plan(st, participants)
     table = simulate(st, pl, SimulationSettings(first_factor_drop=drop, recovery=recovery, seed=seed))
     write_table(table, out)
     typer.echo(
@@ -123,6 +168,7 @@ def analyse_cmd(
     plan: Path | None = typer.Option(None, help="plan CSV"),
     json_out: Path | None = typer.Option(None, "--json", help="write the full analysis as JSON"),
     ci: str = typer.Option("t", help="confidence interval method: t or bootstrap"),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Print MOS per condition and the repeated-measures ANOVA for each measure (and the SSQ comparison)."""
     import json
@@ -130,8 +176,12 @@ def analyse_cmd(
     from rich.console import Console
     from rich.table import Table
 
+    from teleview.files import check_output, write_text
     from teleview.qoe.analysis import analyse, to_jsonable
 
+    _ci_method(ci)
+    if json_out is not None:
+        check_output(json_out, force=force, inputs=[data, study, plan], option="--json")
     table, st = _load_inputs(data, study, plan)
     a = analyse(table, st, ci_method=ci)
     con = Console()
@@ -166,7 +216,7 @@ def analyse_cmd(
     if a.ssq is not None:
         con.print(a.ssq.comparison.to_string(index=False))
     if json_out is not None:
-        json_out.write_text(json.dumps(to_jsonable(a), indent=1))
+        write_text(json_out, json.dumps(to_jsonable(a), indent=1))
         con.print(f"wrote {json_out}")
 
 
@@ -181,12 +231,16 @@ def report_cmd(
     title: str | None = typer.Option(None, help="report title (default: the study name)"),
     ci: str = typer.Option("t", help="confidence interval method: t or bootstrap"),
     pdf: bool = typer.Option(False, "--pdf", help="also write report.pdf with every plot"),
+    force: bool = typer.Option(False, "--force", help="write into an output folder that is not empty"),
 ) -> None:
     """Write the HTML and Markdown report: per measure a MOS plot with CI and an interaction plot, the ANOVA and
     t-test tables, normality, subject screening, and the SSQ scores."""
+    from teleview.files import check_output
     from teleview.qoe.analysis import analyse
     from teleview.qoe.report import write_report
 
+    _ci_method(ci)
+    check_output(out, force=force, inputs=[data, study, plan], folder=True)
     table, st = _load_inputs(data, study, plan)
     files = write_report(analyse(table, st, ci_method=ci), out, title, pdf=pdf)
     typer.echo(
@@ -208,6 +262,8 @@ def power_cmd(
 ) -> None:
     """How many participants a within-subject study needs to detect a MOS difference (paired t-test) and,
     optionally, a within-factor effect (repeated-measures ANOVA, G*Power's formula)."""
+    import math
+
     from teleview.qoe.power import (
         paired_power,
         paired_sample_size,
@@ -215,6 +271,23 @@ def power_cmd(
         sd_of_difference,
     )
 
+    checks = (
+        ("--delta", delta, math.isfinite(delta) and 0 < abs(delta) <= 1e6, "a non-zero MOS difference"),
+        ("--sd", sd, math.isfinite(sd) and 0 < sd <= 1e6, "a positive standard deviation"),
+        ("--rho", rho, -1 < rho < 1, "a correlation between -1 and 1 (exclusive)"),
+        ("--power", power, 0 < power < 1, "a probability between 0 and 1 (exclusive)"),
+        ("--alpha", alpha, 0 < alpha < 1, "a probability between 0 and 1 (exclusive)"),
+        ("--levels", levels, levels == 0 or 2 <= levels <= 100, "0 (skip) or 2 to 100 levels"),
+        ("--eta2", eta2, 0 < eta2 < 1, "a partial eta squared between 0 and 1 (exclusive)"),
+        ("--epsilon", epsilon, 0 < epsilon <= 1, "a sphericity epsilon in (0, 1]"),
+    )
+    for name, value, ok, expected in checks:
+        if not ok:
+            fail(f"{name} {value}: expected {expected}")
+    if levels >= 2 and epsilon < 1 / (levels - 1):
+        fail(
+            f"--epsilon {epsilon}: expected at least 1 / (levels - 1) = {1 / (levels - 1):.4g} for {levels} levels"
+        )
     sdd = sd_of_difference(sd, rho)
     try:
         n = paired_sample_size(delta, sdd, power, alpha)
@@ -227,7 +300,10 @@ def power_cmd(
     for k in sorted({max(2, n // 2), n, 2 * n, 27}):
         typer.echo(f"  n = {k:4d}: power {paired_power(k, abs(delta) / sdd, alpha):.3f}")
     if levels >= 2:
-        m = rm_anova_sample_size(levels, eta2, rho, epsilon, power, alpha)
+        try:
+            m = rm_anova_sample_size(levels, eta2, rho, epsilon, power, alpha)
+        except ValueError as exc:
+            fail(str(exc))
         typer.echo(
             f"RM ANOVA, {levels} levels, eta2_p = {eta2}, rho = {rho}, eps = {epsilon}: {m} participants"
         )

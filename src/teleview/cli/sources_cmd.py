@@ -18,7 +18,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.errors import fail
+from teleview.cli.errors import FORCE_HELP, fail, spec_inputs
 
 SOURCE_HELP = "What to read: sim[:key=value,...], kitti:PATH, PATH.mcap (or mcap:PATH), gst:<GStreamer source description>."
 RIG_HELP = (
@@ -113,12 +113,14 @@ def record_cmd(
     jpeg_quality: int = typer.Option(90, "--jpeg-quality", min=1, max=100, help="JPEG quality."),
     realtime: bool = typer.Option(False, "--realtime", help="Pace sim and mcap sources to the wall clock."),
     camera: str = typer.Option(None, "--camera", help="gst: the camera's name in the rig."),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Record SOURCE to an MCAP file (Foxglove schemas; opens in Foxglove and Rerun).
 
     Images are stored compressed, scans as point clouds with per-point time, intensity, beam and column, and the
     rig as rig.toml inside the file. Every sample is flushed as it is written: a recording cut off by a crash
-    replays up to its last complete sample. Ctrl-C stops and closes the file properly.
+    replays up to its last complete sample. Ctrl-C stops and closes the file properly. An existing file is
+    replaced only with --force, and only once the new recording is complete.
     """
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -129,6 +131,9 @@ def record_cmd(
         fail(f"--image-format must be jpeg or png, got {image_format!r}")
     if duration_s is not None and frames is not None:
         fail("give --duration or --frames, not both")
+    from teleview.files import check_output
+
+    check_output(out, force=force, inputs=[*spec_inputs(source), rig])
     console = Console(stderr=True)
     _warm_up_encoders()  # before a live source starts, so its first frames are not dropped while modules load
     src = _open(source, rig, realtime=realtime, camera=camera)
@@ -381,6 +386,7 @@ def view_cmd(
     rig: Path = typer.Option(None, "--rig", help=RIG_HELP),
     camera: str = typer.Option(None, "--camera", help="gst: the camera's name in the rig."),
     realtime: bool = typer.Option(False, "--realtime", help="Pace sim and mcap sources to the wall clock."),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Look at SOURCE in Rerun: the rig (pinholes, transforms), images and scans in their frames, on a
     capture-time timeline. Cameras are RDF (x right, y down, z forward), the rig and lidars FLU (z up)."""
@@ -395,6 +401,10 @@ def view_cmd(
         fail(f"--color-by must be range or intensity, got {color_by!r}")
     if duration_s is not None and frames is not None:
         fail("give --duration or --frames, not both")
+    if rerun_file is not None:
+        from teleview.files import check_output
+
+        check_output(rerun_file, force=force, inputs=[*spec_inputs(source), rig], option="--rerun")
     console = Console(stderr=True)
     try:
         rec, url = open_recording(

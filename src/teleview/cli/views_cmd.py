@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.errors import fail
+from teleview.cli.errors import FORCE_HELP, fail, spec_inputs
 
 eval_app = typer.Typer(
     help="Measure teleview's stages against ground truth and baselines.", no_args_is_help=True
@@ -29,6 +29,7 @@ def render(
     completion: str = typer.Option(
         "guided", help="Depth completion: guided (teleview's) or ipbasic (baseline)."
     ),
+    force: bool = typer.Option(False, "--force", help="Write into an output folder that is not empty."),
 ) -> None:
     """Run the view pipeline (temporal filter, projection, pierce-through removal, depth completion, occluder
     removal, novel views) on SOURCE and write, per frame, the augmented view, the novel views and camera A's depth
@@ -42,9 +43,13 @@ def render(
 
     from teleview.cli.sources_cmd import _open
     from teleview.console.view_producer import colourise_depth
+    from teleview.files import check_output, write_text
     from teleview.sensors import Frame, Scan
     from teleview.views import PipelineConfig, ViewPipeline, tune_allocator
 
+    if completion not in ("guided", "ipbasic"):
+        fail(f"--completion must be guided or ipbasic, got {completion!r}")
+    check_output(out, force=force, inputs=spec_inputs(source), folder=True)
     tune_allocator()
     src = _open(source, None, realtime=False)
     if not src.rig.lidars or len(src.rig.cameras) < 1:
@@ -106,7 +111,7 @@ def render(
         "stage_ms_median": {k: statistics.median(v) for k, v in stage_ms.items()},
         "flags": flags,
     }
-    (out / "timing.json").write_text(json.dumps(summary, indent=2))
+    write_text(out / "timing.json", json.dumps(summary, indent=2))
     if done == 0:
         got = ", ".join(f"{n} {c}" for n, c in delivered.items()) or "none"
         fail(
@@ -122,6 +127,7 @@ def eval_views(
     out: Path = typer.Option(Path("out/eval_views.json"), "--out", "-o", help="Where to write the JSON."),
     data: Path = typer.Option(None, help="The real data folder (default $TELEVIEW_DATA or ../shared/data)."),
     quick: bool = typer.Option(False, help="A smaller sim and fewer frames: a smoke run in about a minute."),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """The view stages measured: depth completion (guided vs IP-Basic on Middlebury and KITTI), the temporal
     filter on the sim, occluder removal and novel views against the sim's exact renders, the motorcycle warp, and
@@ -132,8 +138,10 @@ def eval_views(
 
     from rich.console import Console
 
+    from teleview.files import check_output, write_text
     from teleview.views.evaluate import format_table, run_all
 
+    check_output(out, force=force)
     if data is not None and not (data / "kitti" / "object" / "calib").is_dir():
         fail(
             f"--data {data}: no KITTI object frames (expected {data / 'kitti' / 'object'} with calib/, image_2/, "
@@ -142,7 +150,6 @@ def eval_views(
     root = data or Path(os.environ.get("TELEVIEW_DATA", "../shared/data"))
     with Console().status("measuring (minutes at full size; --quick for a smoke run)"):
         result = run_all(root if root.exists() else None, quick=quick)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2, default=float))
+    write_text(out, json.dumps(result, indent=2, default=float))
     typer.echo(format_table(result))
     typer.echo(f"wrote {out}")

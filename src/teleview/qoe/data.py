@@ -74,12 +74,29 @@ def read_table(path: str | Path) -> pd.DataFrame:
     if not path.exists():
         raise FileNotFoundError(f"{path}: study data file not found")
     suffix = path.suffix.lower()
-    if suffix == ".csv":
-        df = pd.read_csv(path, dtype=str, keep_default_na=False, encoding="utf-8-sig")
-    elif suffix in (".parquet", ".pq"):
-        df = pd.read_parquet(path)
-    else:
-        raise ValueError(f"{path}: unknown table format {suffix!r}; expected .csv or .parquet")
+    try:
+        if suffix == ".csv":
+            df = pd.read_csv(path, dtype=str, keep_default_na=False, encoding="utf-8-sig")
+        elif suffix in (".parquet", ".pq"):
+            df = pd.read_parquet(path)
+        else:
+            raise ValueError(f"{path}: unknown table format {suffix!r}; expected .csv or .parquet")
+    except UnicodeDecodeError as exc:
+        raise QoEDataError(
+            str(path), [DataIssue("file", f"not UTF-8 text (byte {exc.start}); expected a CSV table")]
+        ) from None
+    except pd.errors.EmptyDataError:
+        raise QoEDataError(
+            str(path), [DataIssue("file", f"empty file; expected a header with {list(REQUIRED_COLUMNS)}")]
+        ) from None
+    except pd.errors.ParserError as exc:
+        raise QoEDataError(str(path), [DataIssue("file", f"not a readable CSV table: {exc}")]) from None
+    except ValueError as exc:  # pyarrow's ArrowInvalid for a damaged Parquet file
+        if suffix in (".parquet", ".pq"):
+            raise QoEDataError(
+                str(path), [DataIssue("file", f"not a readable Parquet file: {exc}")]
+            ) from None
+        raise
     df[ROW] = np.arange(1, len(df) + 1)
     return df
 
@@ -92,15 +109,20 @@ def load_table(
 
 
 def write_table(table: pd.DataFrame, path: str | Path) -> Path:
-    """Write a long table as CSV or Parquet (chosen by the suffix)."""
+    """Write a long table as CSV or Parquet (chosen by the suffix); an existing file is replaced only by a whole
+    one (written under a temporary name, renamed when complete)."""
+    from teleview.files import replacing
+
     path = Path(path)
     out = table.drop(columns=[ROW], errors="ignore")
-    if path.suffix.lower() == ".csv":
-        out.to_csv(path, index=False)
-    elif path.suffix.lower() in (".parquet", ".pq"):
-        out.to_parquet(path, index=False)
-    else:
+    suffix = path.suffix.lower()
+    if suffix not in (".csv", ".parquet", ".pq"):
         raise ValueError(f"{path}: unknown table format; expected .csv or .parquet")
+    with replacing(path) as tmp:
+        if suffix == ".csv":
+            out.to_csv(tmp, index=False)
+        else:
+            out.to_parquet(tmp, index=False)
     return path
 
 
@@ -148,6 +170,8 @@ def validate(
         )
     if missing_cols:
         raise QoEDataError(source, issues)
+    if df.empty:
+        raise QoEDataError(source, [DataIssue("rows", "no observations: the table has no data rows")])
 
     rows = df[ROW].to_numpy()
     part = df["participant"].astype("string").str.strip()

@@ -131,6 +131,31 @@ def _fields(table: dict, allowed: set[str], where: str, path: str) -> None:
         raise StudyError(f"{path}: {where}: unknown field(s) {bad}; expected {sorted(allowed)}")
 
 
+#: the largest study this reads: levels per factor, conditions (the product of the levels), repetitions, training
+#: trials and points on a rating scale
+MAX_LEVELS = 100
+MAX_CONDITIONS = 10_000
+MAX_REPETITIONS = 100
+MAX_TRAINING_TRIALS = 1000
+MAX_SCALE_POINTS = 101
+
+
+def _finite(table: dict, key: str, where: str, path: str) -> float | None:
+    if key not in table:
+        return None
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(float(v)):
+        raise StudyError(f"{path}: {where}.{key}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _integer(table: dict, key: str, where: str, path: str, default: int, low: int, high: int) -> int:
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
+        raise StudyError(f"{path}: {where}.{key}: expected an integer from {low} to {high}, got {v!r}")
+    return v
+
+
 def _req(table: dict, key: str, kind, where: str, path: str):
     if key not in table:
         raise StudyError(f"{path}: {where}: missing field {key!r}")
@@ -144,9 +169,13 @@ def load_study(path: str | Path) -> Study:
     """Read a study TOML file (format in the module docstring). Raises StudyError naming the field."""
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise StudyError(f"{path}: study file not found") from None
+    except IsADirectoryError:
+        raise StudyError(f"{path}: is a folder (expected a study TOML file)") from None
+    except UnicodeDecodeError as exc:
+        raise StudyError(f"{path}: not UTF-8 text (byte {exc.start}); expected a study TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(f"{path}: not valid TOML: {exc}") from None
     return study_from_dict(doc, str(path))
@@ -178,18 +207,35 @@ def study_from_dict(doc: dict, path: str = "<study>") -> Study:
             raise StudyError(
                 f"{path}: {where}.levels ({name}): expected 2 or more distinct strings, got {levels!r}"
             )
+        if len(levels) > MAX_LEVELS:
+            raise StudyError(
+                f"{path}: {where}.levels ({name}): expected at most {MAX_LEVELS} levels, got {len(levels)}"
+            )
         factors.append(Factor(name, tuple(levels)))
     names = [f.name for f in factors]
+    conditions = int(np.prod([len(f.levels) for f in factors], dtype=float))
+    if conditions > MAX_CONDITIONS:
+        raise StudyError(
+            f"{path}: [[factors]]: {conditions} conditions (the product of the levels); expected at most "
+            f"{MAX_CONDITIONS}"
+        )
     if len(set(names)) != len(names):
         raise StudyError(f"{path}: [[factors]]: duplicate factor names in {names}")
     scales = dict(PRESET_SCALES)
     for sname, s in doc.get("scales", {}).items():
         where = f"scales.{sname}"
         _fields(s, {"low", "high", "anchors"}, where, path)
-        try:
-            scales[sname] = Scale(
-                sname, int(s.get("low", 1)), int(s.get("high", 5)), tuple(s.get("anchors", ()))
+        low = _integer(s, "low", where, path, 1, -1000, 1000)
+        high = _integer(s, "high", where, path, 5, -1000, 1000)
+        if high - low + 1 > MAX_SCALE_POINTS:
+            raise StudyError(
+                f"{path}: {where}: expected at most {MAX_SCALE_POINTS} points, got {low}..{high}"
             )
+        anchors = s.get("anchors", ())
+        if not isinstance(anchors, list | tuple) or not all(isinstance(a, str) for a in anchors):
+            raise StudyError(f"{path}: {where}.anchors: expected a list of strings, got {anchors!r}")
+        try:
+            scales[sname] = Scale(sname, low, high, tuple(anchors))
         except (ValueError, TypeError) as exc:
             raise StudyError(f"{path}: {where}: {exc}") from None
     measures = []
@@ -213,15 +259,17 @@ def study_from_dict(doc: dict, path: str = "<study>") -> Study:
                     f"{path}: {where}.scale ({name}): unknown scale {sname!r}; known: {sorted(scales)}"
                 )
             scale = scales[sname]
-        lo, hi = m.get("min"), m.get("max")
+        lo, hi = _finite(m, "min", where, path), _finite(m, "max", where, path)
+        if lo is not None and hi is not None and not lo < hi:
+            raise StudyError(f"{path}: {where} ({name}): expected min < max, got min {lo:g}, max {hi:g}")
         measures.append(
             Measure(
                 name=name,
                 kind=kind,
                 scale=scale,
                 unit=str(m.get("unit", "")),
-                min=None if lo is None else float(lo),
-                max=None if hi is None else float(hi),
+                min=lo,
+                max=hi,
                 question=str(m.get("question", "")),
                 higher_is_better=bool(m.get("higher_is_better", True)),
                 integer=bool(m.get("integer", m.get("unit") == "count")),
@@ -235,10 +283,13 @@ def study_from_dict(doc: dict, path: str = "<study>") -> Study:
     reps = head.get("repetitions", 1)
     training = head.get("training_trials", 0)
     for key, v in (("repetitions", reps), ("training_trials", training)):
-        if not isinstance(v, int) or v < (1 if key == "repetitions" else 0):
+        if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "repetitions" else 0):
             raise StudyError(
                 f"{path}: study.{key}: expected a {'positive' if key == 'repetitions' else 'non-negative'} integer, got {v!r}"
             )
+    reps = _integer(head, "repetitions", "study", path, 1, 1, MAX_REPETITIONS)
+    training = _integer(head, "training_trials", "study", path, 0, 0, MAX_TRAINING_TRIALS)
+    seed = _integer(head, "seed", "study", path, 0, 0, 2**63 - 1)
     ssq = doc.get("ssq", {})
     _fields(ssq, {"phases"}, "[ssq]", path)
     phases = tuple(ssq.get("phases", ()))
@@ -246,7 +297,7 @@ def study_from_dict(doc: dict, path: str = "<study>") -> Study:
         name=str(head.get("name", Path(path).stem)),
         factors=tuple(factors),
         measures=tuple(measures),
-        seed=int(head.get("seed", 0)),
+        seed=seed,
         order=order,
         repetitions=reps,
         training_trials=training,

@@ -76,14 +76,11 @@ def read_velodyne_bin(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_image_rgb(path: str | Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from an image file (grey images as three equal channels)."""
-    import cv2
+    """(H, W, 3) uint8 RGB from an image file (grey images as three equal channels); a missing or damaged
+    file is a SensorDataError naming it."""
+    from .images import read_image_rgb as read
 
-    p = Path(path)
-    bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise SensorDataError(f"{p}: cannot read image (missing or not an image OpenCV decodes)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return read(path)
 
 
 def read_kitti_timestamps(path: str | Path) -> np.ndarray:

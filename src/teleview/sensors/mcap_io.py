@@ -272,7 +272,16 @@ class McapWriter:
         self.fsync = fsync
         self.stats = RecordStats(self.path)
         self._pb = _pb()
-        self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        # A new file is written in place, so a crash keeps every sample written so far; an existing file is
+        # replaced only by a complete recording (written under a temporary name, renamed when closed).
+        self._partial: Path | None = None
+        if self.path.exists():
+            from teleview.files import partial_path
+
+            self._partial = partial_path(self.path)
+            self._f = open(self._partial, "wb")  # noqa: SIM115 - closed in close()
+        else:
+            self._f = open(self.path, "xb")  # noqa: SIM115 - closed in close()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._schema_records: list[bytes] = []
@@ -575,6 +584,9 @@ class McapWriter:
         self._write(footer_head + struct.pack("<I", crc))
         self._write(MAGIC)
         self._f.close()
+        if self._partial is not None:
+            os.replace(self._partial, self.path)
+            self._partial = None
         return self.stats
 
     def __enter__(self) -> McapWriter:
