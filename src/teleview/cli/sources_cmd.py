@@ -18,7 +18,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.errors import FORCE_HELP, fail, spec_inputs
+from teleview.cli.errors import FORCE_HELP, fail, spec_inputs, warn
 
 SOURCE_HELP = "What to read: sim[:key=value,...], kitti:PATH, PATH.mcap (or mcap:PATH), gst:<GStreamer source description>."
 RIG_HELP = (
@@ -74,9 +74,13 @@ def _open(spec: str, rig: Path | None, realtime: bool | None = None, camera: str
     from teleview.transport.gst_source import GstSourceError
 
     try:
-        return open_source(spec, rig=rig, realtime=realtime, camera=camera)
+        src = open_source(spec, rig=rig, realtime=realtime, camera=camera)
     except (SourceSpecError, McapError, RigError, GstSourceError, ValueError) as exc:
         fail(str(exc))
+    mismatch = getattr(src, "rig_mismatch", None)
+    if rig is not None and callable(mismatch) and (differences := mismatch()):
+        warn(f"--rig {rig} does not match the recording {spec}: {'; '.join(differences)}")
+    return src
 
 
 def _limits_text(duration_s: float | None, frames: int | None) -> str:

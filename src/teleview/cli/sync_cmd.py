@@ -14,7 +14,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.errors import fail
+from teleview.cli.errors import FORCE_HELP, fail
 
 sync_app = typer.Typer(
     name="sync",
@@ -29,7 +29,17 @@ def register(app: typer.Typer) -> None:
     app.add_typer(sync_app, name="sync")
 
 
+def _finite(**values: float) -> None:
+    for name, v in values.items():
+        if not math.isfinite(v):
+            fail(f"--{name.replace('_', '-')} must be a finite number, got {v}")
+
+
 def _depth_range(depth_min: float, depth_max: float) -> tuple[float, float] | None:
+    if math.isnan(depth_min) or math.isnan(depth_max) or math.isinf(depth_min):
+        fail(
+            f"--depth-min {depth_min} and --depth-max {depth_max} must be numbers (--depth-max 0: unlimited)"
+        )
     if depth_max <= 0 or math.isinf(depth_max):
         return None if depth_min <= 0 else (depth_min, math.inf)
     if not 0 <= depth_min < depth_max:
@@ -45,15 +55,26 @@ def figure_cmd(
     baseline: float = typer.Option(0.5, help="camera spacing, metres"),
     depth_min: float = typer.Option(0.5, help="nearest depth that counts, metres"),
     depth_max: float = typer.Option(20.0, help="farthest depth that counts, metres"),
+    force: bool = typer.Option(False, "--force", help="write into an output folder that is not empty"),
 ) -> None:
     """Reproduce Paper II's experiments: mean Δd against Δt (0-25 ms) and speed (0.7-2.8 m/s) for a parallel and
     a 20°-converged pair; mean Δd against convergence 0-40°; all ray pairs against the principal ray. Exact means
     over all pixel pairs. Writes dd_vs_dt, dd_vs_convergence, principal_vs_all (.png, .svg, .csv) and
     distributions.csv."""
+    from teleview.files import check_output
     from teleview.sync.figures import FigureSetup, reproduce
 
     if width % 4:
         fail(f"--width {width} must be a multiple of 4 (4:3 images)")
+    if width > 4096:
+        fail(f"--width {width}: at most 4096 pixels (the means are exact over all pixel pairs)")
+    _finite(hfov=hfov, baseline=baseline)
+    if not 0 < hfov < 180:
+        fail(f"--hfov {hfov}: expected a field of view between 0 and 180 degrees")
+    if not 0 < baseline <= 1e3:
+        fail(f"--baseline {baseline}: expected a camera spacing in (0, 1000] metres")
+    _depth_range(depth_min, depth_max)
+    check_output(out, force=force, folder=True)
     setup = FigureSetup(
         width=width,
         height=width * 3 // 4,
@@ -88,6 +109,7 @@ def design_cmd(
     seed: int = typer.Option(0, help="random seed"),
     rectified: bool = typer.Option(True, help="KITTI raw: use the rectified cameras"),
     json_out: Path | None = typer.Option(None, "--json", help="also write the answer as JSON"),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """What sync accuracy the rig needs: per camera pair, the largest sync error Δt that keeps the mean depth
     uncertainty (eq. 5.2, and with --percentile that percentile of Δd too) at or under --max-uncertainty for
@@ -95,15 +117,25 @@ def design_cmd(
     from rich.console import Console
     from rich.table import Table
 
+    from teleview.files import check_output, write_text
     from teleview.rig import RigError
     from teleview.rig.load import load_rig, rig_format
     from teleview.sync.design import required_sync
     from teleview.sync.rig_matrix import rig_cameras
 
-    if speed < 0:
-        fail(f"--speed must be >= 0 m/s, got {speed}")
+    _finite(speed=speed, max_uncertainty=max_uncertainty, max_sync_ms=max_sync_ms)
+    if not 0 <= speed <= 1e3:
+        fail(f"--speed must be 0 to 1000 m/s, got {speed}")
     if max_uncertainty <= 0:
         fail(f"--max-uncertainty must be > 0 m, got {max_uncertainty}")
+    if percentile is not None and not 0 < percentile < 100:
+        fail(f"--percentile must be between 0 and 100, got {percentile}")
+    if not 0 < max_sync_ms <= 1e5:
+        fail(f"--max-sync-ms must be in (0, 100000] ms, got {max_sync_ms}")
+    if samples > 10_000_000:
+        fail(f"--samples must be at most 10000000, got {samples}")
+    if json_out is not None:
+        check_output(json_out, force=force, inputs=[rig], option="--json")
     try:
         r = load_rig(rig, rectified=rectified) if rig_format(rig) == "kitti-raw" else load_rig(rig)
         specs = rig_cameras(r)
@@ -151,7 +183,7 @@ def design_cmd(
     if json_out is not None:
         payload = {"rig": str(rig), "speed_m_s": speed, "max_uncertainty_m": max_uncertainty,
                    "percentile": percentile, "depth_range_m": rng, "pairs": rows}  # fmt: skip
-        json_out.write_text(json.dumps(payload, indent=2))
+        write_text(json_out, json.dumps(payload, indent=2))
 
 
 @sync_app.command("from-timestamps")
@@ -175,6 +207,7 @@ def from_timestamps_cmd(
     scale: float = typer.Option(1.0, help="evaluate the cameras at this resolution factor (faster below 1)"),
     seed: int = typer.Option(0, help="random seed"),
     json_out: Path | None = typer.Option(None, "--json", help="also write the report as JSON"),
+    force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Each sensor pair's sync-error distribution from capture-time logs, and the depth uncertainty it causes:
     for camera pairs the mean Δd (eq. 5.2) at the mean and the 95th-percentile |Δt|; for pairs with a lidar or
@@ -182,12 +215,20 @@ def from_timestamps_cmd(
     from rich.console import Console
     from rich.table import Table
 
+    from teleview.files import check_output, write_text
     from teleview.rig import RigError
     from teleview.sync.fromlogs import analyse_logs
     from teleview.sync.timestamps import TimestampError
 
-    if speed < 0:
-        fail(f"--speed must be >= 0 m/s, got {speed}")
+    _finite(speed=speed, precision=precision, scale=scale)
+    if not 0 <= speed <= 1e3:
+        fail(f"--speed must be 0 to 1000 m/s, got {speed}")
+    if not 0 < precision < 1:
+        fail(f"--precision must be between 0 and 1 (a relative half-width), got {precision}")
+    if not 0 < scale <= 4:
+        fail(f"--scale must be in (0, 4], got {scale}")
+    if json_out is not None:
+        check_output(json_out, force=force, inputs=[path, rig], option="--json")
     try:
         report = analyse_logs(
             path, speed_m_s=speed, rig_path=rig,
@@ -214,7 +255,7 @@ def from_timestamps_cmd(
                       f"{s['p95_abs_ms']:.3f}", f"{s['max_abs_ms']:.3f}", e1, e2)  # fmt: skip
     console.print(table)
     if json_out is not None:
-        json_out.write_text(json.dumps(report, indent=2, default=float))
+        write_text(json_out, json.dumps(report, indent=2, default=float))
 
 
 @sync_app.command("optimise")
@@ -240,12 +281,29 @@ def optimise_cmd(
 
     from teleview.sync.design import optimise_convergence, pinhole_camera
 
-    if speed < 0:
-        fail(f"--speed must be >= 0 m/s, got {speed}")
+    _finite(speed=speed, sync_ms=sync_ms, min_overlap=min_overlap, overlap_depth=overlap_depth, hfov=hfov)
+    if not 0 <= speed <= 1e3:
+        fail(f"--speed must be 0 to 1000 m/s, got {speed}")
+    if not 0 <= sync_ms <= 1e5:
+        fail(f"--sync-ms must be 0 to 100000 ms, got {sync_ms}")
+    if not 0 <= min_overlap <= 1:
+        fail(f"--min-overlap must be 0 to 1, got {min_overlap}")
+    if not 0 < overlap_depth <= 1e4:
+        fail(f"--overlap-depth must be in (0, 10000] m, got {overlap_depth}")
+    if not 0 < hfov < 180:
+        fail(f"--hfov {hfov}: expected a field of view between 0 and 180 degrees")
+    if not (0 <= max_convergence <= 180 and 0 < step <= 180):
+        fail(
+            f"--max-convergence must be 0 to 180 and --step in (0, 180] degrees, got {max_convergence}, {step}"
+        )
+    if width > 4096:
+        fail(f"--width {width}: at most 4096 pixels")
     try:
         bases = [float(b) for b in baselines.split(",")]
     except ValueError:
         fail(f"--baselines must be comma-separated numbers in metres, got {baselines!r}")
+    if not bases or len(bases) > 100 or not all(0 < b <= 1e3 for b in bases):
+        fail(f"--baselines must be 1 to 100 comma-separated baselines in (0, 1000] metres, got {baselines!r}")
     try:
         res = optimise_convergence(
             pinhole_camera("cam", width, width * 3 // 4, hfov), speed_m_s=speed, sync_error_s=sync_ms * 1e-3,

@@ -811,7 +811,39 @@ class McapSource(Source):
             except RigError:
                 self.close()
                 raise
+            self.recorded_rig: Rig | None = rig
+        else:
+            self.recorded_rig = None
+            if self._rig_text is not None:
+                from teleview.rig.toml_io import rig_from_toml
+
+                try:
+                    self.recorded_rig = rig_from_toml(self._rig_text, source=f"{self.path}:{RIG_ATTACHMENT}")
+                except RigError:
+                    self.recorded_rig = None
         self.rig = rig
+
+    def rig_mismatch(self) -> list[str]:
+        """How the rig in use differs from the rig stored in the recording (empty when they agree or when the
+        file has no rig): sensors only one of them has, and cameras whose image size differs."""
+        rec = self.recorded_rig
+        if rec is None or rec is self.rig:
+            return []
+        out = []
+        missing = [n for n in rec.sensor_names if n not in self.rig.sensor_names]
+        extra = [n for n in self.rig.sensor_names if n not in rec.sensor_names]
+        if missing:
+            out.append(f"recorded sensors not in the rig: {', '.join(missing)}")
+        if extra:
+            out.append(f"rig sensors not in the recording: {', '.join(extra)}")
+        for name, spec in self.rig.cameras.items():
+            if name in rec.cameras:
+                a, b = spec.model, rec.cameras[name].model
+                if (a.width, a.height) != (b.width, b.height):
+                    out.append(
+                        f"camera {name} is {a.width}x{a.height} in the rig, {b.width}x{b.height} recorded"
+                    )
+        return out
 
     # -- summary (when the file is complete) ---------------------------------------------------------------------
     def _read_summary(self) -> None:
