@@ -10,6 +10,7 @@ import time
 
 import aiohttp
 import pytest
+import raw_ws
 
 from teleview.console.immersive_app import THREE_MODULE, make_immersive
 
@@ -109,8 +110,14 @@ def test_three_js_is_served_from_node_modules_and_static_paths_are_confined():
                         assert body == THREE_MODULE.read_bytes()
                     else:  # not installed: a 404 that says how to install it
                         assert r.status == 404 and "make node" in await r.text()
-                async with http.get(url + "static/../immersive_app.py") as r:
-                    assert r.status == 404
+            # sent as written (aiohttp's client would normalise the path before the server saw it)
+            for path in (
+                "/static/../immersive_app.py",
+                "/static/%2e%2e/immersive_app.py",
+                "/static/..%2fserver.py",
+            ):
+                status, body = await asyncio.to_thread(raw_ws.get, server.port, path)
+                assert status == 404 and b"import" not in body, path
         finally:
             await server.stop()
 
