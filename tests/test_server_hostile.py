@@ -36,6 +36,14 @@ def running(request):
         yield r
 
 
+@pytest.fixture(autouse=True)
+def no_traceback_logged(caplog):
+    """Whatever a test sends, the servers log no traceback (aiohttp logs an unhandled handler error with one)."""
+    yield
+    tracebacks = [r for r in caplog.records if r.exc_info or "Traceback" in r.getMessage()]
+    assert not tracebacks, [r.getMessage() for r in tracebacks]
+
+
 def _rejected(r, reason: str) -> int:
     return r.server.rejected.get(reason, 0)
 
@@ -166,6 +174,46 @@ def test_garbage_requests_get_a_400_and_the_server_stays_up(running, request_byt
     status, _ = raw_ws.raw_http(running.server.port, request_bytes)
     assert status in (400, 505), status  # 505: HTTP version not supported
     assert raw_ws.get(running.server.port, "/api/stats")[0] == 200
+
+
+@pytest.mark.parametrize(
+    "path", ["/static/" + "a" * 300, "/static/" + "a/" * 2000, "/static/" + "%2e%2e/" * 500 + "etc/passwd"]
+)
+def test_over_long_names_are_not_found_never_a_500(running, path):
+    status, _ = raw_ws.get(running.server.port, path)
+    assert status in (404, 400), (path[:40], status)
+
+
+@pytest.mark.parametrize(
+    "extra", [{"X-Pad": "a" * 20000}, {f"X-{i}": "a" for i in range(300)}, {"Cookie": "c=" + "x" * 20000}]
+)
+def test_oversized_requests_are_a_400_and_logged_in_one_line(running, extra):
+    """aiohttp answers these 400 itself and would log a traceback: the server makes it one line (and counts it)."""
+    before = _rejected(running, "malformed")
+    status, _ = raw_ws.get(running.server.port, "/api/stats", extra)
+    assert status == 400
+    assert _wait(lambda: _rejected(running, "malformed") == before + 1)
+    assert raw_ws.get(running.server.port, "/api/stats")[0] == 200
+
+
+def test_at_most_max_pages_at_once_and_room_again_when_one_leaves():
+    from teleview.console.server import MAX_PAGES
+
+    with _immersive() as r:
+        pages = [RawWebSocket(r.server.port) for _ in range(MAX_PAGES)]
+        try:
+            assert all(p.status == 101 for p in pages)
+            extra = RawWebSocket(r.server.port)
+            assert extra.status == 503
+            extra.sock.close()
+            pages.pop().close()
+            assert _wait(lambda: len(r.server.clients) < MAX_PAGES)
+            again = RawWebSocket(r.server.port)
+            assert again.status == 101
+            pages.append(again)
+        finally:
+            for p in pages:
+                p.sock.close()
 
 
 @pytest.mark.parametrize(

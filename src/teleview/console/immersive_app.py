@@ -27,7 +27,7 @@ from teleview.immersive.control import CONTROL_TYPES, TaskControlError, parse_ta
 from teleview.immersive.remote import RemoteTask, TaskSource
 
 from .engine import ConsoleEngine
-from .server import CONTENT_TYPES, ConsoleServer
+from .server import ConsoleServer
 
 __all__ = [
     "ImmersiveServer",
@@ -91,22 +91,16 @@ class ImmersiveServer(ConsoleServer):
         self.page_report: dict[str, list[float]] = {}
 
     # -- files ------------------------------------------------------------------------------------------------
+    static_root = STATIC
+
     def _file(self, relative: str) -> web.StreamResponse:
         if relative == "vendor/three.module.js":
             if not THREE_MODULE.is_file():
                 raise web.HTTPNotFound(
                     text=f"404: three.js is not installed at {THREE_MODULE}: run `make node` (npm ci)\n"
                 )
-            candidate = THREE_MODULE
-        else:
-            candidate = (STATIC / relative).resolve()
-            if STATIC not in candidate.parents or not candidate.is_file():
-                raise web.HTTPNotFound(text="404: not found\n")
-        return web.Response(
-            body=candidate.read_bytes(),
-            content_type=CONTENT_TYPES.get(candidate.suffix, "application/octet-stream"),
-            headers={"Cache-Control": "no-store"},
-        )
+            return self._send_file(THREE_MODULE)
+        return super()._file(relative)
 
     # -- messages ---------------------------------------------------------------------------------------------
     def _hello(self) -> dict:

@@ -18,10 +18,12 @@ import json
 import logging
 import secrets
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from aiohttp import WSMsgType, web
+from aiohttp.http_exceptions import HttpProcessingError
 
 from teleview.transport.h264_encoder import EncodedChunk
 
@@ -44,6 +46,8 @@ CONTENT_TYPES = {
 CLIENT_QUEUE = 12
 #: the largest WebSocket message a page may send; a larger one closes its connection (counted)
 MAX_WS_MESSAGE = 1 << 16
+#: pages connected at once at most; one more is refused (503) until one leaves
+MAX_PAGES = 16
 #: a page whose oldest unacknowledged chunk is older than this is behind: its streams skip to their next key frame
 BACKLOG_S = 0.15
 #: ... and a key frame waits while the backlog is older than this, or larger than BACKLOG_BYTES
@@ -61,6 +65,31 @@ UPGRADE_S = 15.0
 TIER_PROBATION_S = 30.0
 
 __all__ = ["ConsoleServer"]
+
+_RUNNING: weakref.WeakSet = weakref.WeakSet()
+
+
+class _OneLineHttpErrors(logging.Filter):
+    """aiohttp logs a request it cannot parse (a line too long, too many headers, not HTTP) with a traceback
+    after answering it 400: make that one line, and count it as rejected by the servers running."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, HttpProcessingError):
+            for server in list(_RUNNING):
+                server.rejected["malformed"] += 1
+            message = " ".join(str(exc.message).split())[:200]
+            record.msg, record.args, record.exc_info, record.exc_text = (
+                "refused a malformed request (%s): %s",
+                (exc.code, message),
+                None,
+                None,
+            )
+            record.levelno, record.levelname = logging.INFO, "INFO"
+        return True
+
+
+_HTTP_ERRORS_FILTER = _OneLineHttpErrors()
 
 
 @dataclass(eq=False)
@@ -209,10 +238,28 @@ class ConsoleServer:
     async def _static(self, request: web.Request) -> web.StreamResponse:
         return self._file(request.match_info["path"])
 
+    #: the folder the page's files are served from
+    static_root = STATIC
+
     def _file(self, relative: str) -> web.StreamResponse:
-        candidate = (STATIC / relative).resolve()
-        if STATIC not in candidate.parents or not candidate.is_file():
-            raise web.HTTPNotFound(text="404: not found\n")
+        return self._send_file(self._find(self.static_root, relative))
+
+    @staticmethod
+    def _find(root: Path, relative: str) -> Path:
+        """``root / relative`` when that is a file inside ``root``; else a 404 (never a 500: an over-long or
+        unreadable name is not found either)."""
+        try:
+            if len(relative) > 512:
+                raise OSError("name too long")
+            candidate = (root / relative).resolve()
+            if root in candidate.parents and candidate.is_file():
+                return candidate
+        except (OSError, ValueError):
+            pass
+        raise web.HTTPNotFound(text="404: not found\n")
+
+    @staticmethod
+    def _send_file(candidate: Path) -> web.Response:
         return web.Response(
             body=candidate.read_bytes(),
             content_type=CONTENT_TYPES.get(candidate.suffix, "application/octet-stream"),
@@ -244,7 +291,9 @@ class ConsoleServer:
             "codec": "avc1.42E01F",
         }
 
-    async def _ws(self, request: web.Request) -> web.WebSocketResponse:
+    async def _ws(self, request: web.Request) -> web.StreamResponse:
+        if len(self.clients) >= MAX_PAGES:
+            return self._refuse("too_many_pages", 503, f"{MAX_PAGES} pages are connected already; close one")
         ws = web.WebSocketResponse(heartbeat=20, max_msg_size=MAX_WS_MESSAGE)
         await ws.prepare(request)
         client = _Client(ws, waiting_key=set(self.stream_names))
@@ -483,6 +532,8 @@ class ConsoleServer:
     # -- lifecycle --------------------------------------------------------------------------------------------
     async def start(self) -> str:
         self.loop = asyncio.get_running_loop()
+        logging.getLogger("aiohttp.server").addFilter(_HTTP_ERRORS_FILTER)
+        _RUNNING.add(self)
         self._runner = web.AppRunner(self.app, access_log=None)
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port)
@@ -496,6 +547,7 @@ class ConsoleServer:
         return f"http://{host}:{self.port}/" + (f"?token={self.token}" if self.token else "")
 
     async def stop(self) -> None:
+        _RUNNING.discard(self)
         if self._stats_task:
             self._stats_task.cancel()
         for client in list(self.clients):
