@@ -57,7 +57,7 @@ def test_calib_target_bad_board_file(tmp_path):
     res = runner.invoke(
         app, ["calib", "target", str(img), "--board", str(bad), "--out", str(tmp_path / "r.toml")]
     )
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "board.type must be 'chessboard' or 'charuco'" in res.output
 
 
@@ -77,7 +77,7 @@ def test_calib_target_too_few_views(tmp_path):
     res = runner.invoke(
         app, ["calib", "target", *paths, "--board", str(EXAMPLES / "opencv_stereo_chessboard.toml")]
     )
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "camera 'cam': 2 views of the board, need at least 4" in res.output
 
 
@@ -119,7 +119,7 @@ def test_calib_lidar_mismatched_inputs(tmp_path):
             "velodyne",
         ],
     )
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "1 --image but 2 --scan" in res.output
 
 
@@ -197,7 +197,7 @@ def test_calib_lidar_restarts_print_the_spread_and_write_the_kept_end(data_dir, 
 
 def test_calib_lidar_rejects_a_bad_edge_offset(data_dir):
     res = runner.invoke(app, _kitti_lidar_args(data_dir, "--edge-offset", "half"))
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "--edge-offset 'half'" in res.output
 
 
@@ -241,7 +241,11 @@ def test_calib_assess_a_users_grid_against_its_constraints(tmp_path):
     assert a["column_distance_max_abs_error_mm"] < 1e-6 and a["row_distance_max_abs_error_mm"] < 1e-6
     assert a["column_rotation_spread_max_deg"] < 1e-6 and a["row_rotation_max_deg"] < 1e-6
     rig, grid = _truth_rig(tmp_path, shift_m=0.002)
-    res = runner.invoke(app, ["calib", "assess", "--rig", str(rig), "--grid", str(grid), "--json", str(js)])
+    args = ["calib", "assess", "--rig", str(rig), "--grid", str(grid), "--json", str(js)]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and "pass --force to replace it" in res.output  # the first answer is kept
+    res = runner.invoke(app, [*args, "--force"])
+    assert res.exit_code == 0, res.output
     a = json.loads(js.read_text())
     assert abs(a["column_distance_max_abs_error_mm"] - 2.0) < 0.01
 
@@ -250,10 +254,10 @@ def test_calib_assess_bad_grid_is_a_clear_error(tmp_path):
     rig, grid = _truth_rig(tmp_path)
     grid.write_text(grid.read_text().replace("v24 = [2, 4]\n", ""))
     res = runner.invoke(app, ["calib", "assess", "--rig", str(rig), "--grid", str(grid)])
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "the grid is 3x5 but cells [(2, 4)] have no view" in res.output
     res = runner.invoke(app, ["calib", "assess", "--rig", str(rig)])
-    assert res.exit_code == 1 and "--rig and --grid go together" in res.output
+    assert res.exit_code == 2 and "--rig and --grid go together" in res.output
 
 
 def test_calib_targetless_bad_input_is_named_before_colmap_runs(tmp_path):
@@ -276,15 +280,15 @@ def test_calib_targetless_bad_input_is_named_before_colmap_runs(tmp_path):
         str(tmp_path / "r.toml"),
     ]
     res = runner.invoke(app, [*base, "--known-distance", "cam0@pos0", "cam9@pos1", "0.1"])
-    assert res.exit_code == 1 and "'cam9@pos1' is not one of the images" in res.output
+    assert res.exit_code == 2 and "'cam9@pos1' is not one of the images" in res.output
     res = runner.invoke(app, [*base, "--known-distance", "cam0@pos0", "cam0@pos1", "0"])
-    assert res.exit_code == 1 and "distance must be positive" in res.output
+    assert res.exit_code == 2 and "distance must be positive" in res.output
     grid = tmp_path / "grid.toml"
     grid.write_text('column_spacing_m = 0.15\nrow_spacing_m = 0.1\n[views]\n"cam0@pos0" = [0, 0]\n')
     res = runner.invoke(
         app, [*base, "--known-distance", "cam0@pos0", "cam0@pos1", "0.1", "--grid", str(grid)]
     )
-    assert res.exit_code == 1 and "grid" in res.output
+    assert res.exit_code == 2 and "grid" in res.output
     from teleview.calibration.targetless import calibrate_targetless
 
     with pytest.raises(ValueError, match="does not place \\['cam1@pos1'\\]"):

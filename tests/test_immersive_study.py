@@ -215,7 +215,7 @@ def test_qoe_run_refuses_a_mismatched_plan_on_the_command_line(short_plan, tmp_p
     res = CliRunner().invoke(
         app, ["qoe", "run", str(tmp_path / "bad.csv"), "--study", str(STUDY), "--participant", pid]
     )
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "level 'drone' is not one of ['overhead', 'ground']" in res.output
 
 

@@ -122,7 +122,7 @@ def test_validate_command_reports_row_and_column(study_run, tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join(lines) + "\n")
     r = runner.invoke(app, ["qoe", "validate", str(bad), "--study", str(EXAMPLE), "--plan", str(plan)])
-    assert r.exit_code == 1
+    assert r.exit_code == 2
     assert "row 3, column 'value'" in r.output and "off the scale" in r.output
 
 
@@ -133,7 +133,7 @@ def test_plan_command_latin_square_and_bad_order(tmp_path):
     )
     assert r.exit_code == 0 and "latin_square" in r.output
     r = runner.invoke(app, ["qoe", "plan", str(EXAMPLE), "-n", "8", "--order", "shuffle", "--out", str(out)])
-    assert r.exit_code == 1 and "--order: 'shuffle' is not one of" in r.output
+    assert r.exit_code == 2 and "--order: 'shuffle' is not one of" in r.output
 
 
 def test_order_effect_matches_scipy_and_three_factor_report(tmp_path):

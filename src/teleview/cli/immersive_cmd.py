@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from teleview.cli.console_cmd import allow_host_option
+from teleview.cli.errors import fail
 
 
 def register(app: typer.Typer) -> None:
@@ -97,8 +98,7 @@ def qoe_run(
     try:
         session = load_study_session(study, plan, participant, out, attempt_limit_s)
     except (PlanMismatch, StudyError) as exc:
-        typer.echo(str(exc), err=True)
-        raise typer.Exit(1) from None
+        fail(str(exc))
     if not is_loopback(host) and not token:
         token = make_token()
     server = make_immersive(

@@ -88,14 +88,14 @@ def plan_cmd(
     _participants(participants)
     if seed is not None and not 0 <= seed < 2**63:
         fail(f"--seed must be 0 to 2**63 - 1, got {seed}")
+    if order is not None and order not in ORDER_SCHEMES:
+        fail(f"--order: {order!r} is not one of {list(ORDER_SCHEMES)}")
     check_output(out, force=force, inputs=[study])
     try:
         st = load_study(study)
     except StudyError as exc:
         fail(str(exc))
     if order is not None:
-        if order not in ORDER_SCHEMES:
-            fail(f"--order: {order!r} is not one of {list(ORDER_SCHEMES)}")
         st = dataclasses.replace(st, order=order)
     if seed is not None:
         st = dataclasses.replace(st, seed=seed)
@@ -156,7 +156,7 @@ def validate_cmd(
     study: Path | None = typer.Option(None, help="study TOML: checks factors, levels, measures and scales"),
     plan: Path | None = typer.Option(None, help="plan CSV: checks participants and each trial's levels"),
 ) -> None:
-    """Check a data table; lists every problem with its row and column and exits 1 if there is any."""
+    """Check a data table; lists every problem with its row and column and exits with code 2 if there is any."""
     table, _ = _load_inputs(data, study, plan)
     typer.echo(f"{data}: OK, {len(table)} rows, {table['participant'].nunique()} participants")
 
