@@ -30,10 +30,10 @@ def immersive(
     allow_host: list[str] = allow_host_option(),
     seed: int = typer.Option(0, help="Seed of the target layout and order."),
     targets: int = typer.Option(5, min=1, help="Targets to touch per attempt."),
-    width: int = typer.Option(480, min=64, help="Per-eye image width, px."),
-    height: int = typer.Option(270, min=64, help="Per-eye image height, px."),
+    width: int = typer.Option(480, min=64, max=4096, help="Per-eye image width, px."),
+    height: int = typer.Option(270, min=64, max=4096, help="Per-eye image height, px."),
     rate_hz: float = typer.Option(
-        20.0, "--rate", min=1.0, help="Camera frame rate of the simulated pairs, Hz."
+        20.0, "--rate", min=1.0, max=240.0, help="Camera frame rate of the simulated pairs, Hz."
     ),
     duration_s: float = typer.Option(
         0.0, "--duration", help="Stop after this many seconds (0 = until Ctrl-C)."
