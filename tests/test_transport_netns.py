@@ -31,8 +31,11 @@ HERE = Path(__file__).resolve().parent
 PORT = 5610
 
 
-def topo_text(cam_ns, cam_addr, disp_ns, disp_addr, *, protocol="udp", key_env=None, size="320x240"):
+def topo_text(
+    cam_ns, cam_addr, disp_ns, disp_addr, *, protocol="udp", key_env=None, size="320x240", disp_bind=None
+):
     key = f'\npassphrase_env = "{key_env}"' if key_env else ""
+    bind = f'\nbind = "{disp_bind}"' if disp_bind else ""
     return f"""
 [hosts.site]
 address = "{cam_addr}"
@@ -40,7 +43,7 @@ netns = "{cam_ns}"
 
 [hosts.operator]
 address = "{disp_addr}"
-netns = "{disp_ns}"
+netns = "{disp_ns}"{bind}
 
 [codecs.h264]
 encoder = "x264enc"
@@ -128,9 +131,9 @@ def test_transport_netns_faults_loss_delay_outage(tmp_path):
                 "60",
             ],
         )
-        # the camera sends to the router's address; the relay forwards to the display's
+        # the camera sends to the router's address; the relay forwards to the display's, where it listens (bind)
         path = tmp_path / "topo.toml"
-        path.write_text(topo_text(cam, cam_a, disp, router_a))
+        path.write_text(topo_text(cam, cam_a, disp, router_a, disp_bind=disp_b))
         topo = load_topology(path)
         sup = Supervisor(topo, ["view", "cam"], log_dir=tmp_path / "logs", restart=False)
         log = tmp_path / "logs" / "view.jsonl"

@@ -21,7 +21,7 @@ import numpy as np
 from teleview.sensors import Frame, Source
 
 from . import capture_time
-from .addresses import source_address
+from .addresses import sender_address
 from .gst import init
 from .keyframes import FeedbackSocket, force_keyframe
 from .pipelines import Codec, Link, add_capture_time_extension, sender_desc
@@ -259,7 +259,7 @@ class CameraNode:
         # over; GStreamer's I420 layout is packed (as OpenCV writes it) when the width is a multiple of 8
         fmt = "I420" if size[0] % 8 == 0 and size[1] % 2 == 0 else "RGB"
         self._formats[cam] = fmt
-        bind = self.bind_address or source_address(lk.host for lk in self.outputs[cam])
+        bind = sender_address(self.bind_address, [lk.host for lk in self.outputs[cam]])
         desc = sender_desc(
             self.codec, self.outputs[cam], width=size[0], height=size[1], fps=fps, raw_format=fmt, bind=bind
         )

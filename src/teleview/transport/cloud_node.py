@@ -11,7 +11,7 @@ import logging
 from dataclasses import dataclass, field
 
 from . import capture_time
-from .addresses import source_address
+from .addresses import sender_address
 from .camera_node import _probe, rtp_ssrc
 from .gst import init
 from .guard import RtpGuard
@@ -125,7 +125,7 @@ class CloudNode:
     def start(self) -> CloudNode:
         init()
         for route in self.routes:
-            bind = self.bind_address or source_address(lk.host for lk, _ in route.outputs)
+            bind = sender_address(self.bind_address, [lk.host for lk, _ in route.outputs])
             desc, pays = route_desc(route, self.decoder, bind)
 
             def setup(pipeline, pays=pays, cam=route.camera, route=route, bind=bind):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .addresses import udp_socket, url_host
+from .addresses import sender_address, udp_socket, url_host
 from .capture_time import EXT_ID, EXT_URI, make_extension
 
 __all__ = [
@@ -159,7 +159,8 @@ def sink_desc(links: list[Link], name: str = "net", bind: str | None = None) -> 
     """The network end of a sender: one RTP stream to each link (UDP fan-out in one multiudpsink).
 
     ``bind``: the local address the sender's sockets bind to (its own host's address); each SRT caller then gets a
-    free local port on it. None: the UDP sink binds where GStreamer puts it (a node attaches its own socket)."""
+    free local port on it (or on the address its receiver is reached through, on a host with several interfaces).
+    None: the sinks bind where GStreamer puts them (a node attaches its own socket to the UDP sink)."""
     if not links:
         return "fakesink sync=false async=false"
     udp = [lk for lk in links if lk.protocol == "udp"]
@@ -170,8 +171,12 @@ def sink_desc(links: list[Link], name: str = "net", bind: str | None = None) -> 
         at = f" bind-address={bind}" if bind else ""
         sinks.append(f"multiudpsink name={name} clients={clients}{at} sync=false async=false")
     for i, lk in enumerate(srt):
-        # libsrt binds a caller's local side only for a non-zero port: pick a free one on the bind address
-        at = f" localaddress={bind} localport={_free_udp_port(bind)}" if bind else ""
+        # libsrt binds a caller's local side only for a non-zero port: pick a free one on the address this link
+        # leaves from (``bind``, or on a host with several interfaces the one its receiver is reached through)
+        at = ""
+        if bind:
+            local = sender_address(bind, [lk.host])
+            at = f" localaddress={local} localport={_free_udp_port(local)}"
         sinks.append(
             f"srtsink name={name}_srt{i} uri=srt://{url_host(lk.host)}:{lk.port} mode=caller "
             f"latency={lk.latency_ms}{at} wait-for-connection=false sync=false async=false" + _srt_key(lk)
