@@ -7,6 +7,7 @@ from .completion import METHODS, CompletionConfig, complete
 from .ground import GroundPlane, fit_ground_plane, seed_ground
 from .pierce import PierceConfig, PierceResult, remove_behind_boxes, remove_pierce_through, window_for
 from .projection import ProjectedScan, project_scan
+from .rings import ACROSS_RINGS, ALONG_RING, EXTENDED, MEASURED, RingsConfig, complete_rings
 from .temporal_filter import (
     FilteredScan,
     TemporalFilter,
@@ -20,6 +21,12 @@ __all__ = [
     "METHODS",
     "CompletionConfig",
     "complete",
+    "RingsConfig",
+    "complete_rings",
+    "MEASURED",
+    "ALONG_RING",
+    "ACROSS_RINGS",
+    "EXTENDED",
     "GroundPlane",
     "fit_ground_plane",
     "seed_ground",

@@ -1,6 +1,6 @@
 """Depth completion: sparse depth (H, W) float32 metres, 0 = unknown, to a dense depth image.
 
-Two methods behind one function, :func:`complete`:
+Three methods behind one function, :func:`complete`:
 
 - ``"ipbasic"``: the morphological baseline written from the description in Ku, Harakeh and Waslander,
   "In Defense of Classical Image Processing: Fast Depth Completion on the CPU" (CRV 2018), the "fast" variant:
@@ -10,6 +10,10 @@ Two methods behind one function, :func:`complete`:
   pyramid (push); going back down (pull), each pixel without a sample takes a weighted mean of the coarser cells
   around it, each weighted by its distance and by how close the colour of the samples it holds is to the pixel's
   colour, so depth does not bleed across colour edges. Samples are kept exactly. It runs in numba, O(pixels).
+- ``"rings"``: completion along the lidar's rings (the sample's true neighbours), then across them, then
+  extension along each column's plane (:mod:`teleview.depth.rings`). The image is optional (it picks the side
+  of depth edges across rings). On real lidar scans it beats IP-Basic (64 beams) and linear interpolation
+  (32 beams) at the held-out points; ``teleview eval depth`` measures it. It runs in numba, O(pixels).
 
 Both fill every pixel (the whole frame, extrapolated where nothing is known) and never return NaN.
 """
@@ -23,10 +27,11 @@ import numpy as np
 from numba import njit
 
 from .bands import run_in_bands
+from .rings import RingsConfig, complete_rings
 
 __all__ = ["CompletionConfig", "complete", "METHODS"]
 
-METHODS = ("guided", "ipbasic")
+METHODS = ("guided", "ipbasic", "rings")
 
 
 @dataclass(frozen=True)
@@ -37,6 +42,7 @@ class CompletionConfig:
     ``radius`` the coarse cells looked at on each pull step: 0 = the 2x2 bilinear parents, r = (2r+1)^2 around.
     ``inverse_depth``: interpolate 1/depth, in which any plane is linear in the pixel coordinates (and near
     surfaces win at edges). ``ipbasic_max_depth_m`` is IP-Basic's inversion constant (100 m in the paper).
+    ``rings``: the parameters of the ``"rings"`` method (:class:`teleview.depth.rings.RingsConfig`).
     ``threads``: the large pyramid levels are split into this many bands of rows, one thread each (OpenCV runs
     IP-Basic's filters on all cores too); the result does not depend on it.
     """
@@ -46,6 +52,7 @@ class CompletionConfig:
     radius: int = 0
     ipbasic_max_depth_m: float = 100.0
     threads: int = 2
+    rings: RingsConfig = RingsConfig()
 
 
 _DEFAULT = CompletionConfig()
@@ -406,8 +413,8 @@ def complete(
 ) -> np.ndarray:
     """Dense (H, W) float32 depth in metres from ``sparse`` (H, W) float32 metres, 0 = unknown.
 
-    ``image`` is the (H, W, 3) uint8 RGB image of the same camera (required by ``"guided"``, ignored by
-    ``"ipbasic"``). ``ignore_colour`` (H, W) bool marks pixels whose colour does not belong to the depth being
+    ``image`` is the (H, W, 3) uint8 RGB image of the same camera (required by ``"guided"``, optional for
+    ``"rings"``, ignored by ``"ipbasic"``). ``ignore_colour`` (H, W) bool marks pixels whose colour does not belong to the depth being
     completed (an occluder in front of it); they are filled by distance alone. Non-finite or negative sparse
     values count as unknown. With no sample at all the result is all zeros (unknown), never an exception.
     """
@@ -418,6 +425,15 @@ def complete(
         return _ipbasic(
             np.where(np.isfinite(s) & (s > 0), s, 0).astype(np.float32), config.ipbasic_max_depth_m
         )
+    if method == "rings":
+        img = None
+        if image is not None:
+            img = np.asarray(image)
+            if img.shape != s.shape + (3,) or img.dtype != np.uint8:
+                raise ValueError(
+                    f"complete: image must be (H, W, 3) uint8 matching sparse {s.shape}, got {img.shape} {img.dtype}"
+                )
+        return complete_rings(s, img, config.rings, config.threads)[0]
     if method == "guided":
         if image is None:
             raise ValueError("complete: method 'guided' needs the RGB image of the same camera")

@@ -365,6 +365,16 @@ def complete(
                 f"complete: ignore_colour must be {s.shape}, got {tuple(np.shape(ignore_colour))}"
             )
         out = _guided(mod, s, _on(mod, image, np.uint8), config, ignore_colour)
+    elif method == "rings":  # sweeps along rows and columns: on the CPU (numba), the result moved back
+        from .completion import complete as cpu_complete
+
+        host = cpu_complete(
+            asnumpy(s),
+            None if image is None else asnumpy(_on(mod, image, np.uint8)),
+            method="rings",
+            config=config,
+        )
+        out = mod.asarray(host)
     else:
         raise ValueError(f"complete: method must be one of {METHODS}, got {method!r}")
     return asnumpy(out) if to_host else out
