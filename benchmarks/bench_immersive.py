@@ -104,7 +104,7 @@ def _trace_breakdown(trace: list) -> dict:
 
 _PAGE_STATE = """() => { const st = window.immersive.state; return { control: st.controlLatency,
    control_next: st.controlLatencyNextFrame || null, video: st.videoLatency, frame: st.frameMs,
-   render: st.renderMs, rtt: st.bestRtt, presented: st.presented, rendered: st.rendered ?? null,
+   render: st.renderMs, rtt: st.clock.bestRtt, presented: st.presented, rendered: st.rendered ?? null,
    errors: st.errors, skipped: st.skipped, split: st.controlSplit,
    trace: st.trace ? [...st.trace.entries()] : [] }; }"""
 

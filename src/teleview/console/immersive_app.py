@@ -100,6 +100,8 @@ class ImmersiveServer(ConsoleServer):
                     text=f"404: three.js is not installed at {THREE_MODULE}: run `make node` (npm ci)\n"
                 )
             return self._send_file(THREE_MODULE)
+        if relative.startswith("common/"):  # the modules shared with the console page
+            return self._send_file(self._find(ConsoleServer.static_root, relative))
         return super()._file(relative)
 
     # -- messages ---------------------------------------------------------------------------------------------

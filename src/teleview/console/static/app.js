@@ -1,30 +1,19 @@
 // teleview console: H.264 over one WebSocket, decoded with WebCodecs, drawn on canvases.
 // Latency = the wall time at the animation frame that presents a decoded frame minus its capture time
 // (the server's clock, offset by ping/pong where the page is on another host), per stream.
-"use strict";
+// The wire protocol, the clock and the flow-control acks: ./common/wire.js (shared with the immersive page).
+import { Acker, Clock, codecSupported, median, readChunk, socketUrl, unsupportedText } from "/static/common/wire.js";
 
-const params = new URLSearchParams(location.search);
-const token = params.get("token");
-const wsUrl = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws` +
-  (token ? `?token=${encodeURIComponent(token)}` : "");
-const HEADER_BYTES = 24;
-// Same host: the page and the server read the same wall clock, so no offset is estimated. Otherwise the offset
-// comes from the ping with the smallest round trip, and never sits below what the chunks' send times prove
-// (a chunk cannot arrive before it was sent).
-const SAME_HOST = /^(127\.|localhost$|\[::1\]$|::1$)/.test(location.hostname);
-const state = { streams: [], byName: {}, clockOffsetMs: 0, minOffsetMs: -Infinity, bestRtt: Infinity, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null,
-                takenBytes: 0, lastAckMs: 0, flow: null, tier: 0 };
-// Flow control: the page tells the server how many binary bytes it has taken, at most every ACK_MS; a page that
-// falls behind (slow link, busy browser) then gets only what it can take, each stream skipping to its next key frame.
+const clock = new Clock();
+const state = { streams: [], byName: {}, clock, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null,
+                takenBytes: 0, flow: null, tier: 0 };
 // A chunk counts as taken once it is decoded and drawn (or left out), not when it arrives: a busy page's decode
 // queue is backlog too (takenBytes: what the acks report).
-const ACK_MS = 40;
+const acker = new Acker(send);
 // A tile with no new frame for this long is marked stale.
 const STALE_MS = 2000;
 const $ = (id) => document.getElementById(id);
 
-function nowServerMs() { return performance.timeOrigin + performance.now() + state.clockOffsetMs; }
-function median(a) { if (!a.length) return null; const s = [...a].sort((x, y) => x - y); return s[Math.floor(s.length / 2)]; }
 
 function makeTile(info, index) {
   const first = info;
@@ -78,22 +67,17 @@ function taken(s, n) {
 }
 
 function onChunk(buf) {
-  const dv = new DataView(buf);
-  const s = state.streams[dv.getUint8(0)];
+  const c = readChunk(buf);
+  clock.onChunk(c);
+  const s = state.streams[c.stream];
   if (!s) { state.takenBytes += buf.byteLength; return; }
-  if (!decodeChunk(s, dv, buf)) state.takenBytes += buf.byteLength; // left out: taken at once
+  if (!decodeChunk(s, c, buf.byteLength)) state.takenBytes += buf.byteLength; // left out: taken at once
 }
 
 // true when the chunk went to the decoder (its bytes count as taken once it is drawn)
-function decodeChunk(s, dv, buf) {
-  const key = (dv.getUint8(1) & 1) === 1;
-  const captureUs = Number(dv.getBigInt64(8, true) / 1000n);
-  if (!SAME_HOST) {
-    const sentMs = Number(dv.getBigInt64(16, true) / 1000n) / 1000;
-    state.minOffsetMs = Math.max(state.minOffsetMs, sentMs - (performance.timeOrigin + performance.now()));
-    state.clockOffsetMs = Math.max(state.clockOffsetMs, state.minOffsetMs);
-  }
-  s.arrivals.push(nowServerMs() - captureUs / 1000);
+function decodeChunk(s, c, bytes) {
+  const { key, captureUs } = c;
+  s.arrivals.push(clock.now() - captureUs / 1000);
   if (s.arrivals.length > 100) s.arrivals.shift();
   if (!key && !s.haveKey) return false;
   if (!s.decoder) {
@@ -104,13 +88,13 @@ function decodeChunk(s, dv, buf) {
   if (key) s.haveKey = true;
   if (s.decoder.state !== "configured") return false;
   if (s.decoder.decodeQueueSize > 4 && !key) { s.haveKey = false; s.skipped++; return false; } // behind: skip to the next key frame
-  s.pending.push(buf.byteLength);
-  s.decoder.decode(new EncodedVideoChunk({ type: key ? "key" : "delta", timestamp: captureUs, data: new Uint8Array(buf, HEADER_BYTES) }));
+  s.pending.push(bytes);
+  s.decoder.decode(new EncodedVideoChunk({ type: key ? "key" : "delta", timestamp: captureUs, data: c.data }));
   return true;
 }
 
 function animate() {
-  const now = nowServerMs();
+  const now = clock.now();
   for (const s of state.streams) {
     if (s.toMeasure !== null) {
       const lat = now - s.toMeasure;
@@ -191,11 +175,8 @@ function showControl(c) {
 }
 
 function ack(force) {
-  const t = performance.now();
-  if (!force && t - state.lastAckMs < ACK_MS) return;
-  state.lastAckMs = t;
   for (const s of state.streams) if (!s.decoder || s.decoder.decodeQueueSize === 0) taken(s, s.pending.length);
-  send({ type: "ack", bytes: state.takenBytes });
+  acker.maybe(state.takenBytes, force);
 }
 
 function buildControls(hello) {
@@ -235,13 +216,9 @@ function attachDrag(s) {
 // WebCodecs without this codec (Firefox on Linux decodes H.264 only through the system's FFmpeg, libavcodec): say so
 // on screen instead of showing blank tiles, and stop making decoders.
 async function checkCodec(codec) {
-  let ok = false;
-  try { ok = (await VideoDecoder.isConfigSupported({ codec, optimizeForLatency: true })).supported === true; } catch (e) { ok = false; }
+  const ok = await codecSupported(codec);
   if (ok || codec !== state.codec) return;
-  const firefox = /Firefox\//.test(navigator.userAgent);
-  state.unsupported = `this browser cannot decode ${codec} (H.264) with WebCodecs` + (firefox
-    ? ": Firefox on Linux needs the system's FFmpeg (Debian: apt install libavcodec59) and media.ffmpeg.enabled in about:config"
-    : ": use current Chromium or Firefox");
+  state.unsupported = unsupportedText(codec);
   for (const s of state.streams) { if (s.decoder && s.decoder.state !== "closed") s.decoder.close(); s.decoder = null; taken(s, s.pending.length); }
   $("status").textContent = state.unsupported;
   $("status").className = "status down";
@@ -250,7 +227,7 @@ async function checkCodec(codec) {
 
 function send(obj) { if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(obj)); }
 
-function ping() { send({ type: "ping", client_ms: performance.timeOrigin + performance.now() }); }
+function ping() { send(clock.ping()); }
 
 function connect() {
   if (typeof VideoDecoder === "undefined") {
@@ -258,7 +235,7 @@ function connect() {
     $("status").className = "status down";
     return;
   }
-  const ws = new WebSocket(wsUrl);
+  const ws = new WebSocket(socketUrl());
   ws.binaryType = "arraybuffer";
   state.ws = ws;
   ws.onopen = () => { if (state.unsupported) return; $("status").textContent = "live"; $("status").className = "status live"; ping(); };
@@ -297,12 +274,7 @@ function connect() {
     } else if (msg.type === "stats") {
       renderStats(msg);
     } else if (msg.type === "pong") {
-      const t1 = performance.timeOrigin + performance.now();
-      const rtt = t1 - msg.client_ms;
-      if (!SAME_HOST && rtt < state.bestRtt) {
-        state.bestRtt = rtt;
-        state.clockOffsetMs = Math.max(msg.server_ns / 1e6 - (msg.client_ms + t1) / 2, state.minOffsetMs);
-      }
+      clock.onPong(msg);
     } else if (msg.type === "error") {
       console.warn("server rejected a control message:", msg.message);
     }

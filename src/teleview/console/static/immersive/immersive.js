@@ -11,17 +11,14 @@
 // display loop stays idle between camera frames and a new frame is drawn at the next display frame; a headset's
 // session, and ?render=always, draw every display frame.
 import * as THREE from "/static/vendor/three.module.js";
+// the wire protocol, the clock and the flow-control acks, shared with the console page
+import { Acker, Clock, codecSupported, median, readChunk, socketUrl, unsupportedText } from "/static/common/wire.js";
 
 const params = new URLSearchParams(location.search);
-const token = params.get("token");
-const wsUrl = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws` +
-  (token ? `?token=${encodeURIComponent(token)}` : "");
-const HEADER_BYTES = 24;
+const clock = new Clock();
 const MAGENTA = 0xff00ff; // A1 marker: the scene never uses it, so tests can find it
 const $ = (id) => document.getElementById(id);
-const SAME_HOST = /^(127\.|localhost$|\[::1\]$|::1$)/.test(location.hostname);
 const RENDER_ALWAYS = params.get("render") === "always";
-const median = (a) => { if (!a.length) return null; const s = [...a].sort((x, y) => x - y); return s[Math.floor(s.length / 2)]; };
 const push = (a, v, n = 200) => { a.push(v); if (a.length > n) a.shift(); };
 // per stereo frame: capture, server send (header), arrival, decoded, drawn into the texture, presented
 function traceOf(captureUs) {
@@ -31,25 +28,20 @@ function traceOf(captureUs) {
 }
 
 const state = {
-  ws: null, hello: null, task: null, clockOffsetMs: 0, bestRtt: Infinity, codec: "avc1.42E01F",
+  ws: null, hello: null, task: null, clock, codec: "avc1.42E01F",
   frameStates: new Map(), shown: null, toMeasure: null,
   viewpoint: "overhead", augmentation: "A1", mode: "sbs", yaw: 0, pitch: 0,
   seq: 0, command: [0, 0], pendingInput: null, xrSupported: false, xr: false,
   study: null, presented: 0, presentTimes: [], videoLatency: [], controlLatency: [], controlLatencyNextFrame: [], lastDrawn: null, frameMs: [], renderMs: [], lastRaf: null,
   rejected: 0, errors: 0, unsupported: null, arrival: [], decoded: [], controlSplit: [], video: null, stereoIndex: 0, skipped: 0,
   dirty: true, rendered: 0, displayFrames: 0, trace: new Map(), // capture_us -> where each stereo frame was when (server-clock ms): see traceOf()
-  rxBytes: 0, lastAckMs: 0, flow: null,
+  rxBytes: 0, flow: null,
 };
-// Flow control, as on the console: the page tells the server how many binary bytes it has taken (at most every
-// ACK_MS); a page that falls behind then gets only what it can take, the stream skipping to its next key frame.
-const ACK_MS = 40;
-function ack(force) {
-  const t = performance.now();
-  if (!force && t - state.lastAckMs < ACK_MS) return;
-  state.lastAckMs = t;
-  send({ type: "ack", bytes: state.rxBytes });
-}
-const nowServerMs = () => performance.timeOrigin + performance.now() + state.clockOffsetMs;
+// Flow control, as on the console; this page counts a chunk as taken when it arrives (it renders every display
+// frame, so its decode queue is not where a backlog grows)
+const acker = new Acker(send);
+function ack(force) { acker.maybe(state.rxBytes, force); }
+const nowServerMs = () => clock.now();
 
 // -- three.js scene -----------------------------------------------------------------------------------------------
 const canvas = $("view");
@@ -384,14 +376,14 @@ function makeDecoder() {
 }
 
 function onChunk(buf) {
-  const dv = new DataView(buf);
-  if (dv.getUint8(0) !== state.stereoIndex) return;
+  const c = readChunk(buf);
+  clock.onChunk(c);
+  if (c.stream !== state.stereoIndex) return;
   const v = state.video;
-  const key = (dv.getUint8(1) & 1) === 1;
-  const captureUs = Number(dv.getBigInt64(8, true) / 1000n);
+  const { key, captureUs } = c;
   const tr = traceOf(captureUs);
   tr.arrived = nowServerMs();
-  tr.sent = Number(dv.getBigInt64(16, true) / 1000n) / 1000;
+  tr.sent = c.sentMs;
   push(state.arrival, tr.arrived - captureUs / 1000);
   if (!key && !v.haveKey) return;
   if (!v.decoder) {
@@ -401,7 +393,7 @@ function onChunk(buf) {
   if (key) v.haveKey = true;
   if (v.decoder.state !== "configured") return;
   if (v.decoder.decodeQueueSize > 8 && !key) { v.haveKey = false; state.skipped++; return; } // far behind: resume at a key frame
-  v.decoder.decode(new EncodedVideoChunk({ type: key ? "key" : "delta", timestamp: captureUs, data: new Uint8Array(buf, HEADER_BYTES) }));
+  v.decoder.decode(new EncodedVideoChunk({ type: key ? "key" : "delta", timestamp: captureUs, data: c.data }));
 }
 
 // -- the frame loop -----------------------------------------------------------------------------------------------
@@ -416,7 +408,7 @@ function frame() {
   if (last) {
     state.lastDrawn = null;
     const tr = state.trace.get(last.ts);
-    if (tr) tr.nextFrame = performance.timeOrigin + t0 + state.clockOffsetMs;
+    if (tr) tr.nextFrame = clock.at(t0);
     if (last.inputT !== null) push(state.controlLatencyNextFrame, t0 - last.inputT);
   }
   pollGamepad();
@@ -435,7 +427,7 @@ function frame() {
     state.presented++;
     push(state.presentTimes, performance.now(), 50);
     const tr = state.trace.get(m.ts);
-    if (tr) { tr.raf = performance.timeOrigin + t0 + state.clockOffsetMs; tr.presented = nowServerMs(); }
+    if (tr) { tr.raf = clock.at(t0); tr.presented = nowServerMs(); }
     // the frame state's t_ns is the exact capture time (the header's carries the engine's one-off clock offset)
     push(state.videoLatency, nowServerMs() - (m.fs ? m.fs.t_ns / 1e6 : m.ts / 1000));
     const p = state.pendingInput;
@@ -444,7 +436,7 @@ function frame() {
       state.lastDrawn.inputT = p.t;
       push(state.controlLatency, performance.now() - p.t);
       // where it went: input -> capture of the first frame showing it (server clock), capture -> this screen
-      const inputServerMs = performance.timeOrigin + p.t + state.clockOffsetMs;
+      const inputServerMs = clock.at(p.t);
       push(state.controlSplit, [m.fs.t_ns / 1e6 - inputServerMs, nowServerMs() - m.fs.t_ns / 1e6]);
       state.pendingInput = null;
     }
@@ -534,7 +526,7 @@ canvas.addEventListener("pointermove", (e) => {
 });
 
 function send(obj) { if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(obj)); }
-function ping() { send({ type: "ping", client_ms: performance.timeOrigin + performance.now() }); }
+function ping() { send(clock.ping()); }
 
 function setViewpoint(name) { state.viewpoint = name; $("viewpoint").value = name; if (inControl()) send({ type: "viewpoint", name }); }
 function setAugmentation(name) { state.augmentation = name; $("augmentation").value = name; if (inControl()) send({ type: "augmentation", name }); if (state.shown) applyFrameState(state.shown); }
@@ -563,7 +555,7 @@ function connect() {
     $("status").className = "status down";
     return;
   }
-  const ws = new WebSocket(wsUrl);
+  const ws = new WebSocket(socketUrl());
   ws.binaryType = "arraybuffer";
   state.ws = ws;
   ws.onopen = () => { if (!state.unsupported) { $("status").textContent = "live"; $("status").className = "status live"; } ping(); };
@@ -579,8 +571,7 @@ function connect() {
       state.frameStates.set(msg.capture_us, msg);
       if (state.frameStates.size > 120) state.frameStates.delete(state.frameStates.keys().next().value);
     } else if (msg.type === "pong") {
-      const t1 = performance.timeOrigin + performance.now(), rtt = t1 - msg.client_ms;
-      if (rtt < state.bestRtt) { state.bestRtt = rtt; if (!SAME_HOST) state.clockOffsetMs = msg.server_ns / 1e6 - (msg.client_ms + t1) / 2; }
+      clock.onPong(msg);
     } else if (msg.type === "error") { state.rejected++; console.warn("server rejected a control message:", msg.message); }
     else if (msg.type === "stats" && msg.client) {
       state.flow = msg.client;
@@ -595,13 +586,9 @@ function connect() {
 // WebCodecs without this codec (Firefox on Linux decodes H.264 only through the system's FFmpeg, libavcodec): say so
 // on screen instead of a blank view, and stop making decoders
 async function checkCodec(codec) {
-  let ok = false;
-  try { ok = (await VideoDecoder.isConfigSupported({ codec, optimizeForLatency: true })).supported === true; } catch { ok = false; }
+  const ok = await codecSupported(codec);
   if (ok || codec !== state.codec) return;
-  const firefox = /Firefox\//.test(navigator.userAgent);
-  state.unsupported = `this browser cannot decode ${codec} (H.264) with WebCodecs` + (firefox
-    ? ": Firefox on Linux needs the system's FFmpeg (Debian: apt install libavcodec59) and media.ffmpeg.enabled in about:config"
-    : ": use current Chromium or Firefox");
+  state.unsupported = unsupportedText(codec);
   const v = state.video;
   if (v && v.decoder && v.decoder.state !== "closed") v.decoder.close();
   if (v) v.decoder = null;
