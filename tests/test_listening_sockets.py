@@ -165,6 +165,44 @@ def test_listening_sockets_the_loopback_demo_listens_on_loopback_only(tmp_path):
     assert not wide, f"sockets of a loopback demo on other interfaces (pid, proto, address, port): {wide}"
 
 
+def test_listening_sockets_the_console_on_loopback_listens_on_loopback_only(tmp_path):
+    port = free_tcp_port()
+    out = tmp_path / "console.txt"
+    with open(out, "w") as f:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "teleview.cli.main",
+                "console",
+                "--source",
+                "sim:width=320,height=180,columns=256",
+                "--duration",
+                "240",
+                "--port",
+                str(port),
+            ],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+        )
+    try:
+        t_end = time.monotonic() + 400
+        while time.monotonic() < t_end and "console at" not in out.read_text():
+            assert proc.poll() is None, out.read_text()[-3000:]
+            time.sleep(0.5)
+        assert "console at" in out.read_text(), out.read_text()[-3000:]
+        seen: set[tuple[int, str, str, int]] = set()
+        for _ in range(12):
+            seen |= set(bound_sockets(proc.pid))
+            time.sleep(0.25)
+        assert proc.poll() is None, out.read_text()[-3000:]
+    finally:
+        _stop(proc)
+    assert (proc.pid, "tcp", "127.0.0.1", port) in seen, seen
+    wide = sorted(s for s in seen if not is_loopback(s[2]))
+    assert not wide, f"sockets of a loopback console on other interfaces (pid, proto, address, port): {wide}"
+
+
 TOPO = """\
 [topology]
 name = "bind-test"

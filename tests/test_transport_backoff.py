@@ -54,7 +54,8 @@ def stand_in(code: int, message: str, *, lives_s: float = 0.0, fail: set[str] = 
         if name in fail:
             body = (
                 f"import sys, time; time.sleep({lives_s}); print('starting'); "
-                f"print('a line before', file=sys.stderr); print({message!r}, file=sys.stderr); sys.exit({code})"
+                f"print('a line before', file=sys.stderr); print({message!r}, file=sys.stderr); "
+                f"print('  an indented line that continues it', file=sys.stderr); sys.exit({code})"
             )
         else:
             body = "import time; time.sleep(60)"
@@ -120,7 +121,9 @@ def test_transport_backoff_a_configuration_error_is_not_restarted(tmp_path):
         sup.run(threading.Event(), duration_s=20)
     assert sup.restarts["cam"] == 0 and sup.delays["cam"] == []
     assert info.value.user_error and info.value.returncode == 2
-    assert str(info.value).endswith("error: topo.toml:3: host 'local': bad address")
+    assert str(info.value) == (
+        "node cam exited with a configuration error (exit code 2): topo.toml:3: host 'local': bad address"
+    )
 
 
 def test_transport_backoff_without_restart_a_failed_node_still_fails_the_run(tmp_path):

@@ -93,20 +93,18 @@ def node(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    try:
-        final = run_node(
-            topo,
-            name,
-            source=source,
-            duration_s=duration,
-            log_path=log,
-            stages=stages,
-            stop=stop,
-            on_stats=None if quiet else _print_stats,
-        )
-    except TopologyError as exc:  # found while building the node (an address this machine does not have)
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+    # a TopologyError found while building the node (an address this machine does not have) is a user error:
+    # one line and exit code 2, by the command line's error policy
+    final = run_node(
+        topo,
+        name,
+        source=source,
+        duration_s=duration,
+        log_path=log,
+        stages=stages,
+        stop=stop,
+        on_stats=None if quiet else _print_stats,
+    )
     if quiet:
         _print_stats(final)
 

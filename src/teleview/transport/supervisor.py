@@ -126,6 +126,7 @@ class Supervisor:
         self._quick: dict[str, int] = {n: 0 for n in self.names}
         self._restart_at: dict[str, float] = {}
         self._readers: dict[str, threading.Thread] = {}
+        self._said: dict[str, str] = {}
 
     def start_node(self, name: str) -> subprocess.Popen:
         lp = self.log_dir / f"{name}.jsonl" if self.log_dir else None
@@ -137,6 +138,8 @@ class Supervisor:
             env=env,
             stderr=subprocess.PIPE,
         )
+        self.last_line.pop(name, None)  # what this run says
+        self._said.pop(name, None)
         t = threading.Thread(
             target=self._pass_on, args=(name, proc.stderr), name=f"stderr-{name}", daemon=True
         )
@@ -148,12 +151,16 @@ class Supervisor:
         return proc
 
     def _pass_on(self, name: str, pipe) -> None:
-        """Copy a node's stderr to ours, line by line, keeping its last non-empty line."""
+        """Copy a node's stderr to ours, line by line, keeping its last line that says something: the last one
+        not indented (a traceback ends with the exception's line; an indented line continues a message), else the
+        last non-empty one."""
         out = getattr(sys.stderr, "buffer", None)
         for raw in iter(pipe.readline, b""):
-            text = raw.decode(errors="replace").strip()
-            if text:
-                self.last_line[name] = text[:500]
+            line = raw.decode(errors="replace").rstrip()
+            if line.strip():
+                if not line[:1].isspace():
+                    self._said[name] = line[:500]
+                self.last_line[name] = self._said.get(name) or line.strip()[:500]
             try:
                 if out is not None:
                     out.write(raw)
