@@ -107,6 +107,16 @@ def test_transport_topology_port_clash_names_both_lines():
     assert f"line {line_of(bad, '[[streams]]', 2)}" in msg
 
 
+def test_transport_topology_a_host_listens_on_its_address_or_its_bind():
+    t = parse_topology(
+        GOOD.replace('address = "127.0.0.2"\n', 'address = "203.0.113.9"\nbind = "127.0.0.2"\n')
+    )
+    (s,) = [s for s in t.streams_from("cam") if s.camera == "c1"]
+    assert t.link(s).host == "203.0.113.9"  # where the camera sends
+    assert t.bind_address("view") == "127.0.0.2"  # where the display listens
+    assert t.bind_address("cam") == t.address("cam") == "127.0.0.1"
+
+
 def test_transport_topology_same_port_on_another_host_is_fine():
     ok = GOOD.replace("port = 6000", "port = 6002")  # 6000 is on site (cloud), 6002 on op: no clash
     parse_topology(ok, "t.toml")
@@ -140,6 +150,7 @@ def test_transport_topology_codec_not_installed():
         ('camera = "c1"', 'camera = "c9"', ["has no camera 'c9'"]),
         ("transcode = { width = 160, height = 120 }", "transcode = { width = 161, height = 120 }", ["even"]),
         ('address = "127.0.0.2"', 'address = "operator.example"', ["must be an IP address"]),
+        ('address = "127.0.0.2"\n', 'address = "127.0.0.2"\nbind = "here"\n', ["bind must be an IP address"]),
         ("port = 6002\n", 'port = 6002\npassphrase = "secret-key-1234"\n', ["needs protocol = 'srt'"]),
     ],
 )

@@ -33,7 +33,9 @@ def demo(
         0.0, "--duration", help="Live: stop after this many seconds (0 = until Ctrl-C)."
     ),
     host: str = typer.Option(
-        "127.0.0.1", help="Live: console bind address (anything but loopback needs a token)."
+        "127.0.0.1",
+        help="Live: console bind address (anything but loopback needs a token). The simulated site and the "
+        "display it sends to talk over loopback only, whatever this says.",
     ),
     port: int = typer.Option(8080, help="Live: console port."),
     token: str = typer.Option(

@@ -4,7 +4,8 @@ The site runs in its own process, as it would on the machine: ``teleview node si
 (H.264 over RTP/UDP on loopback, scans and the rig over Zenoh). This process is the operator's display node
 (decode for the views, capture times from the RTP header extension), and whatever consumes the display's Source
 (the console) forwards the cameras' H.264 as it arrived. Ports are picked free at start, so several demos can run
-side by side.
+side by side. Both ends listen on 127.0.0.1 only (RTP, RTCP, Zenoh): nothing of the transport is reachable from
+another machine.
 """
 
 from __future__ import annotations
