@@ -33,6 +33,7 @@ COMMAND_MODULES = [
     "teleview.cli.transport_cmd",
     "teleview.cli.console_cmd",
     "teleview.cli.immersive_cmd",
+    "teleview.cli.eval_cmd",
 ]
 
 for _name in COMMAND_MODULES:

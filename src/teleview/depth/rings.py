@@ -64,6 +64,27 @@ _SPLIT_MIN_PIXELS = 60_000
 
 
 @njit(cache=True, nogil=True)
+def _sanitise(sparse, s, out, level, r_lo, r_hi):
+    """Rows r_lo..r_hi: samples (finite, positive) into ``s`` and ``out``, 0 elsewhere; ``level`` MEASURED where
+    there is a sample, EXTENDED elsewhere. Returns the number of samples."""
+    w = sparse.shape[1]
+    n = 0
+    for r in range(r_lo, r_hi):
+        for c in range(w):
+            x = sparse[r, c]
+            if np.isfinite(x) and x > 0:
+                s[r, c] = x
+                out[r, c] = x
+                level[r, c] = 3
+                n += 1
+            else:
+                s[r, c] = 0
+                out[r, c] = 0
+                level[r, c] = 0
+    return n
+
+
+@njit(cache=True, nogil=True)
 def _neighbours(s, left, right, r_lo, r_hi):
     """Per row: the column of the nearest sample at or left of each pixel (-1 if none), and at or right of it
     (-1 if none). Rows r_lo..r_hi."""
@@ -136,30 +157,33 @@ def _colour_d2(img, r0, c0, r1, c1):
 
 @njit(cache=True, nogil=True)
 def _across(img, has_img, gap, edge, out, level, c_lo, c_hi):
-    """Pass 2, columns c_lo..c_hi: each column's empty runs between filled pixels, up to ``gap`` rows."""
+    """Pass 2, columns c_lo..c_hi: each column's empty runs between filled pixels, up to ``gap`` rows. Reads
+    row by row (each column's last filled row kept), writes only the runs it fills."""
     h = out.shape[0]
-    for c in range(c_lo, c_hi):
-        prev = -1
-        for r in range(h):
-            if out[r, c] <= 0:
+    prev = np.full(c_hi - c_lo, -1, np.int64)
+    for r in range(h):
+        for c in range(c_lo, c_hi):
+            if out[r, c] <= 0 or level[r, c] == 1:
                 continue
-            if prev >= 0 and 1 < r - prev <= gap:
-                da = out[prev, c]
-                db = out[r, c]
-                agree = abs(da - db) <= edge * min(da, db)
-                for q in range(prev + 1, r):
-                    if agree:
-                        t = np.float32((q - prev) / (r - prev))
-                        out[q, c] = (np.float32(1.0) - t) * da + t * db
-                    elif has_img:
-                        if _colour_d2(img, q, c, prev, c) <= _colour_d2(img, q, c, r, c):
-                            out[q, c] = da
-                        else:
-                            out[q, c] = db
+            p = prev[c - c_lo]
+            prev[c - c_lo] = r
+            if p < 0 or r - p <= 1 or r - p > gap:
+                continue
+            da = out[p, c]
+            db = out[r, c]
+            agree = abs(da - db) <= edge * min(da, db)
+            for q in range(p + 1, r):
+                if agree:
+                    t = np.float32((q - p) / (r - p))
+                    out[q, c] = (np.float32(1.0) - t) * da + t * db
+                elif has_img:
+                    if _colour_d2(img, q, c, p, c) <= _colour_d2(img, q, c, r, c):
+                        out[q, c] = da
                     else:
-                        out[q, c] = da if q - prev <= r - q else db
-                    level[q, c] = 1
-            prev = r
+                        out[q, c] = db
+                else:
+                    out[q, c] = da if q - p <= r - q else db
+                level[q, c] = 1
 
 
 @njit(cache=True, nogil=True)
@@ -170,14 +194,17 @@ def _extend_columns(out, span, edge, c_lo, c_hi):
     the two are on one surface (within ``edge`` of each other) and the line stays at a positive inverse depth no
     more than 4 times the last's; otherwise the last value is copied down."""
     h = out.shape[0]
-    for c in range(c_lo, c_hi):
-        first = -1
-        last = -1
-        for r in range(h):
+    firsts = np.full(c_hi - c_lo, -1, np.int64)
+    lasts = np.full(c_hi - c_lo, -1, np.int64)
+    for r in range(h):
+        for c in range(c_lo, c_hi):
             if out[r, c] > 0:
-                if first < 0:
-                    first = r
-                last = r
+                if firsts[c - c_lo] < 0:
+                    firsts[c - c_lo] = r
+                lasts[c - c_lo] = r
+    for c in range(c_lo, c_hi):
+        first = firsts[c - c_lo]
+        last = lasts[c - c_lo]
         if first < 0:
             continue
         for r in range(first):
@@ -224,19 +251,19 @@ def complete_rings(
     :data:`ACROSS_RINGS`, :data:`EXTENDED`). ``image`` (H, W, 3) uint8 (optional) picks the side of depth edges
     across rings. ``threads``: bands of the image run in this many threads (the result does not depend on it).
     With no sample at all the depth is all zeros (unknown)."""
-    s = np.asarray(sparse, dtype=np.float32)
-    s = np.ascontiguousarray(np.where(np.isfinite(s) & (s > 0), s, np.float32(0)), dtype=np.float32)
-    h, w = s.shape
+    raw = np.ascontiguousarray(sparse, dtype=np.float32)
+    h, w = raw.shape
     has_img = image is not None
     img = np.ascontiguousarray(image) if has_img else np.zeros((1, 1, 3), np.uint8)
-    out = s.copy()
-    level = np.where(s > 0, MEASURED, EXTENDED).astype(np.uint8)
-    if not (s > 0).any():
+    nt = max(1, int(threads))
+    s = np.empty((h, w), np.float32)
+    out = np.empty((h, w), np.float32)
+    level = np.empty((h, w), np.uint8)
+    if sum(run_in_bands(_sanitise, h, nt, h * w, _SPLIT_MIN_PIXELS, raw, s, out, level)) == 0:
         return out, level
     cfg = config
-    nt = max(1, int(threads))
-    left = np.empty((h, w), np.int32)
-    right = np.empty((h, w), np.int32)
+    left = np.empty((h, w), np.int16 if w < 32767 else np.int32)
+    right = np.empty((h, w), left.dtype)
     run_in_bands(_neighbours, h, nt, h * w, _SPLIT_MIN_PIXELS, s, left, right)
     run_in_bands(
         _along,
