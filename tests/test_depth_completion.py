@@ -90,6 +90,26 @@ def test_guided_beats_ipbasic_on_kitti_held_out_points(data_dir, fid):
     assert rmse["guided"] < rmse["ipbasic"]
 
 
+@pytest.mark.data
+@pytest.mark.parametrize("fid", ["000000", "000001"])
+def test_rings_beats_guided_and_ipbasic_on_kitti_held_out_points(data_dir, fid):
+    """The same held-out points as above; 'rings' needs no image (given here, it picks sides across rings)."""
+    img, depth = _kitti_frame(data_dir / "kitti" / "object", fid)
+    vv, uu = np.nonzero(depth)
+    hold = np.random.default_rng(0).random(vv.size) < 0.10
+    sparse = depth.copy()
+    sparse[vv[hold], uu[hold]] = 0
+    truth = depth[vv[hold], uu[hold]]
+    err = {
+        m: complete(sparse, img, method=m)[vv[hold], uu[hold]] - truth for m in ("rings", "guided", "ipbasic")
+    }
+    rmse = {m: float(np.sqrt(np.mean(e**2))) for m, e in err.items()}
+    mae = {m: float(np.mean(np.abs(e))) for m, e in err.items()}
+    # measured: 000000 rings 2.96 / 0.45 m; 000001 rings 0.90 / 0.22 m
+    assert rmse["rings"] < min(rmse["guided"], rmse["ipbasic"])
+    assert mae["rings"] < min(mae["guided"], mae["ipbasic"])
+
+
 def _two_regions():
     h, w = 120, 160
     img = np.zeros((h, w, 3), np.uint8)
@@ -129,7 +149,7 @@ def test_slanted_plane_is_interpolated():
     sparse = np.zeros_like(truth)
     sparse[::6, ::2] = truth[::6, ::2]
     img = np.full((h, w, 3), 128, np.uint8)
-    for method in ("guided", "ipbasic"):
+    for method in ("guided", "ipbasic", "rings"):
         out = complete(sparse, img, method=method)
         rel = np.abs(out - truth) / truth
         assert np.median(rel[6:-6]) < 0.03, method
@@ -137,7 +157,7 @@ def test_slanted_plane_is_interpolated():
 
 def test_no_samples_gives_unknown_not_an_error():
     img = np.zeros((20, 30, 3), np.uint8)
-    for method in ("guided", "ipbasic"):
+    for method in ("guided", "ipbasic", "rings"):
         out = complete(np.zeros((20, 30), np.float32), img, method=method)
         assert out.shape == (20, 30) and not out.any()
 
@@ -148,7 +168,7 @@ def test_non_finite_and_negative_samples_count_as_unknown():
     bad[0, :10] = np.nan
     bad[1, :10] = np.inf
     bad[2, :10] = -3.0
-    for method in ("guided", "ipbasic"):
+    for method in ("guided", "ipbasic", "rings"):
         np.testing.assert_allclose(complete(bad, img, method=method), complete(sparse, img, method=method))
 
 
