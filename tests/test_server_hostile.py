@@ -399,3 +399,46 @@ def test_console_toggles_only_from_the_page_in_control():
         assert snap["rejected"]["not_in_control"] == 1 and snap["controlled"] is True
         a.close()
         b.close()
+
+
+def test_the_console_command_refuses_foreign_hosts_and_serves_the_allowed_one():
+    """`teleview console` started as a user starts it: --allow-host reaches the server."""
+    import re
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "teleview.cli.main",
+            "console",
+            "--source",
+            "gst:" + PATTERN,
+            "--port",
+            "0",
+            "--allow-host",
+            "console.site.example",
+            "--duration",
+            "60",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        port = None
+        deadline = time.monotonic() + 60
+        while port is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            m = re.search(r"http://127\.0\.0\.1:(\d+)/", line)
+            port = int(m.group(1)) if m else None
+        assert port, "the console printed no URL"
+        assert raw_ws.get(port, "/api/stats", {"Host": "console.site.example"})[0] == 200
+        assert raw_ws.get(port, "/api/stats", {"Host": "evil.example"})[0] == 403
+        ws = RawWebSocket(port, headers={"Origin": "http://evil.example"})
+        assert ws.status == 403
+        ws.sock.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

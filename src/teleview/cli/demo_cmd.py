@@ -12,6 +12,8 @@ from pathlib import Path
 
 import typer
 
+from teleview.cli.console_cmd import allow_host_option
+
 
 def register(app: typer.Typer) -> None:
     app.command("demo")(demo)
@@ -41,6 +43,7 @@ def demo(
     token: str = typer.Option(
         None, help="Live: console access token (default: generated for non-loopback binds)."
     ),
+    allow_host: list[str] = allow_host_option(),
 ) -> None:
     """Run the simulated mine drift: two cameras and a 64-beam lidar, with the boom that occludes camera A."""
     from teleview.cli import demo_run
@@ -62,4 +65,5 @@ def demo(
             host=host,
             port=port,
             token=token,
+            allow_hosts=tuple(allow_host or ()),
         )

@@ -132,12 +132,14 @@ def run_live(
     token: str | None = None,
     view_rate_hz: float = 0.0,
     transport: bool = True,
+    allow_hosts: tuple[str, ...] = (),
 ) -> dict:
     """Run the sim in real time behind the operator console (printed URL, nothing opened), with a live rate table
     in the terminal, until Ctrl-C (or ``duration_s``). With ``transport`` the simulated site runs in its own
     process as a camera node and this process receives it as a display node on loopback (H.264 over RTP, scans
     and rig over Zenoh), as between a site and an operator. ``view_rate_hz`` 0: the derived views follow the
-    cameras. Returns the console's final stats."""
+    cameras. ``allow_hosts``: host names the console may be opened at besides its address and localhost.
+    Returns the console's final stats."""
     from rich.console import Console
     from rich.live import Live
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
@@ -218,6 +220,7 @@ def run_live(
             host=host,
             port=port,
             token=token,
+            allow_hosts=allow_hosts,
             view_rate_hz=view_rate_hz,
             duration_s=duration_s,
             on_url=ready,
