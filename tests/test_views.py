@@ -309,6 +309,7 @@ def test_splat_cache_gives_the_full_splat_of_each_new_frame(drift):
     skip = {n: m for n, m in pipe._work["masks_small"].items() if n != pipe.camera_a}
     view = pipe.novel_cameras["between"]
     cache: dict = {}
+    maps = []
     for seq in (0, 3, 6):  # frames move (the person walks) while depth and view stay
         frames = {n: drift.camera_frame(n, seq).image for n in drift.rig.cameras}
         got = render(drift.rig, frames, depths, view, skip=skip, cache=cache)
@@ -316,14 +317,38 @@ def test_splat_cache_gives_the_full_splat_of_each_new_frame(drift):
         np.testing.assert_array_equal(got.image, want.image)
         np.testing.assert_array_equal(got.depth, want.depth)
         assert got.n_holes == want.n_holes
-    assert set(cache) == set(drift.rig.cameras)
-    kept = {n: e["winner"] for n, e in cache.items()}
+        maps.append(cache["_map"])
+    # frames 3 and 6 came from the blend map kept at frame 0 (a weighted gather, no splat and no merge)
+    assert maps[0] is maps[1] is maps[2] and got.depth is maps[0]["depth"]
+    assert set(cache) - {"_map"} == set(drift.rig.cameras)
+    kept = {n: e["winner"] for n, e in cache.items() if n != "_map"}
     # a moved view splats again (and gives the full splat)
     moved = view.with_pose(view.world_from_camera @ as_transform(None, [0.3, 0.0, 0.0]))
     got = render(drift.rig, frames, depths, moved, skip=skip, cache=cache)
     np.testing.assert_array_equal(got.image, render(drift.rig, frames, depths, moved, skip=skip).image)
-    assert all(cache[n]["winner"] is not kept[n] for n in cache)
+    assert all(cache[n]["winner"] is not kept[n] for n in kept)
+    assert cache["_map"] is not maps[0]
     # a new depth object (a new scan) splats again
     new_depths = {n: d.copy() * 1.01 for n, d in depths.items()}
     got = render(drift.rig, frames, new_depths, moved, skip=skip, cache=cache)
     np.testing.assert_array_equal(got.image, render(drift.rig, frames, new_depths, moved, skip=skip).image)
+
+
+def test_kept_refill_and_blend_geometry_give_the_full_pipeline_output(drift):
+    """Between scans the occluder refill keeps where in B each masked pixel of A looks, and each novel view which
+    source pixels it blends; only colours are sampled again. Oracle: the same pipeline with both caches emptied
+    before every frame (a full refill and splat each time), byte for byte, over frames with and without a scan."""
+    kept = ViewPipeline(drift.rig, PipelineConfig(threads=1))
+    full = ViewPipeline(drift.rig, PipelineConfig(threads=1))
+    for seq in range(6):
+        frames = {n: drift.camera_frame(n, seq) for n in drift.rig.cameras}
+        scan = drift.lidar_scan(seq // 3) if seq % 3 == 0 else None
+        a = kept.process(frames, scan)
+        full._splats.clear()
+        full._refill.clear()
+        b = full.process(frames, scan)
+        np.testing.assert_array_equal(a.augmented, b.augmented)
+        assert a.novel.keys() == b.novel.keys()
+        for k in a.novel:
+            np.testing.assert_array_equal(a.novel[k], b.novel[k])
+    assert kept._refill and all("_map" in c for c in kept._splats.values())  # the kept paths ran

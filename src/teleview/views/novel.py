@@ -10,6 +10,7 @@ behind a near object, so what shows through it is background). The virtual camer
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -106,26 +107,6 @@ def _splat(grid, depth, colour, skip, rot, trans, fx, fy, cx, cy, src_f, max_rad
 
 
 @njit(cache=True, nogil=True)
-def _gather(winner, colour, cbuf):
-    """cbuf = the colour of each target pixel's winning source pixel (0 where none): the splat's colours again
-    for a new frame whose depth and view are unchanged."""
-    ws = colour.shape[1]
-    for v in range(winner.shape[0]):
-        for u in range(winner.shape[1]):
-            i = winner[v, u]
-            if i >= 0:
-                r = i // ws
-                c = i - r * ws
-                cbuf[v, u, 0] = colour[r, c, 0]
-                cbuf[v, u, 1] = colour[r, c, 1]
-                cbuf[v, u, 2] = colour[r, c, 2]
-            else:
-                cbuf[v, u, 0] = 0
-                cbuf[v, u, 1] = 0
-                cbuf[v, u, 2] = 0
-
-
-@njit(cache=True, nogil=True)
 def _merge(zbufs, cbufs, weights, rel, out_img, out_depth):
     k, h, w = zbufs.shape
     for r in range(h):
@@ -153,6 +134,52 @@ def _merge(zbufs, cbufs, weights, rel, out_img, out_depth):
             out_img[r, c, 1] = np.uint8(min(255.0, s1 / sw + 0.5))
             out_img[r, c, 2] = np.uint8(min(255.0, s2 / sw + 0.5))
             out_depth[r, c] = zmin
+
+
+@njit(cache=True, nogil=True)
+def _blend_map(zbufs, winners, rel, src, sw, weights):
+    """Which source pixels :func:`_merge` blends into each view pixel (``src`` (K, H, W) linear index, -1 none)
+    and their weight sum ``sw`` (0: nothing), for views whose geometry is unchanged from frame to frame."""
+    k, h, w = zbufs.shape
+    for r in range(h):
+        for c in range(w):
+            zmin = np.inf
+            for i in range(k):
+                if zbufs[i, r, c] < zmin:
+                    zmin = zbufs[i, r, c]
+            s = 0.0
+            for i in range(k):
+                src[i, r, c] = -1
+                if np.isfinite(zmin) and zbufs[i, r, c] <= zmin * (1.0 + rel):
+                    src[i, r, c] = winners[i, r, c]
+                    s += weights[i]
+            sw[r, c] = s
+
+
+@njit(cache=True, nogil=True)
+def _blend_gather(src, sw, weights, colours, out_img):
+    """``_merge``'s colours from a :func:`_blend_map`: the same sums in the same order, so the same bytes."""
+    k, h, w = src.shape
+    ws = colours.shape[2]
+    for r in range(h):
+        for c in range(w):
+            if sw[r, c] == 0.0:
+                continue
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            for i in range(k):
+                j = src[i, r, c]
+                if j >= 0:
+                    rr = j // ws
+                    cc = j - rr * ws
+                    wi = weights[i]
+                    s0 += wi * colours[i, rr, cc, 0]
+                    s1 += wi * colours[i, rr, cc, 1]
+                    s2 += wi * colours[i, rr, cc, 2]
+            out_img[r, c, 0] = np.uint8(min(255.0, s0 / sw[r, c] + 0.5))
+            out_img[r, c, 1] = np.uint8(min(255.0, s1 / sw[r, c] + 0.5))
+            out_img[r, c, 2] = np.uint8(min(255.0, s2 / sw[r, c] + 0.5))
 
 
 @njit(cache=True, nogil=True)
@@ -304,6 +331,22 @@ def fill_holes(image: np.ndarray, known: np.ndarray, depth: np.ndarray | None = 
     return out.astype(image.dtype)
 
 
+#: versions of splat cache entries (a new splat is a new version), so a kept blend map knows what it was made from
+_VERSIONS = itertools.count()
+
+
+def _view_key(camera: CameraModel, src_cam: CameraModel, config: RenderConfig) -> tuple:
+    """What a splat of ``src_cam`` into ``camera`` depends on besides the depth, the skip mask and the colours."""
+    return (
+        camera.width,
+        camera.height,
+        camera.K.tobytes(),
+        camera.camera_from_world.tobytes(),
+        src_cam.camera_from_world.tobytes(),
+        config,
+    )
+
+
 def _image_of(frame) -> np.ndarray:
     return frame.image if hasattr(frame, "image") else np.asarray(frame)
 
@@ -349,18 +392,13 @@ def splat_camera(
     hs, ws = d.shape
     img = np.ascontiguousarray(resize_to(_image_of(frame), hs, ws))
     weight = 1.0 / (0.05 + float(np.linalg.norm(src_cam.centre_in_world - camera.centre_in_world)))
-    view_key = (
-        camera.width,
-        camera.height,
-        camera.K.tobytes(),
-        camera.camera_from_world.tobytes(),
-        src_cam.camera_from_world.tobytes(),
-        config,
-    )
+    view_key = _view_key(camera, src_cam, config)
     hit = cache.get(name) if cache is not None else None
     if hit is not None and hit["depth"] is depth and hit["skip"] is skip and hit["view"] == view_key:
         np.copyto(zbuf, hit["zbuf"])
-        _gather(hit["winner"], img, cbuf)
+        win = hit["winner"]  # the colour of each view pixel's winning source pixel (0 where none)
+        np.copyto(cbuf, img.reshape(-1, 3)[np.maximum(win, 0)])
+        cbuf[win < 0] = 0
         return Splat(zbuf, cbuf, weight, hit["n"])
     zbuf.fill(np.inf)
     cbuf.fill(0)
@@ -395,6 +433,8 @@ def splat_camera(
             "zbuf": zbuf.copy(),
             "winner": winner,
             "n": int(n),
+            "weight": weight,
+            "version": next(_VERSIONS),
         }
     return Splat(zbuf, cbuf, weight, int(n))
 
@@ -427,6 +467,12 @@ def compose(splats: list[Splat], camera: CameraModel, config: RenderConfig = Ren
     depth = np.zeros((h, w), np.float32)
     _merge(zbufs, cbufs, weights, float(config.blend_rel_depth), image, depth)
     covered = depth > 0
+    return _finish(image, depth, covered, camera, config, sum(int(s.n_points > 0) for s in splats))
+
+
+def _finish(image, depth, covered, camera: CameraModel, config: RenderConfig, n_cameras: int) -> RenderResult:
+    """Fill the merged view's holes."""
+    h, w = camera.height, camera.width
     n_holes = int(h * w - np.count_nonzero(covered))
     if config.fill_holes and 0 < n_holes < h * w:
         if n_holes > 0.25 * h * w and min(h, w) >= 64:
@@ -439,7 +485,7 @@ def compose(splats: list[Splat], camera: CameraModel, config: RenderConfig = Ren
             cv2.copyTo(up, (~covered).view(np.uint8), image)  # the holes only (boolean indexing is slow)
         else:
             image = fill_holes(image, covered, depth)
-    return RenderResult(image, depth, covered, n_holes, sum(int(s.n_points > 0) for s in splats))
+    return RenderResult(image, depth, covered, n_holes, n_cameras)
 
 
 def render(
@@ -459,6 +505,9 @@ def render(
     view between frames (see :func:`splat_camera`).
     """
     names = [n for n in frames if n in depths and n in rig.cameras and frames[n] is not None]
+    fast = _render_from_map(rig, frames, depths, camera, config, skip, cache, names)
+    if fast is not None:
+        return fast
     zbufs = np.empty((len(names), camera.height, camera.width), np.float32)
     cbufs = np.empty((len(names), camera.height, camera.width, 3), np.uint8)
     splats = [
@@ -475,4 +524,55 @@ def render(
         )
         for i, n in enumerate(names)
     ]
-    return compose(splats, camera, config)
+    result = compose(splats, camera, config)
+    if cache is not None and names and all(n in cache for n in names):
+        _keep_map(cache, names, zbufs, config, result)
+    return result
+
+
+def _keep_map(cache: dict, names: list[str], zbufs: np.ndarray, config: RenderConfig, result) -> None:
+    """Keep which source pixels blend into each view pixel, for the frames until the geometry changes."""
+    entries = [cache[n] for n in names]
+    winners = np.stack([e["winner"] for e in entries])
+    weights = np.array([e["weight"] for e in entries], np.float64)
+    for a in (result.depth, result.covered):
+        a.setflags(write=False)  # handed out again with every frame of this geometry
+    src = np.empty(winners.shape, np.int32)
+    sw = np.empty(winners.shape[1:], np.float64)
+    _blend_map(zbufs, winners, float(config.blend_rel_depth), src, sw, weights)
+    cache["_map"] = {
+        "entries": tuple(e["version"] for e in entries),
+        "src": src,
+        "sw": sw,
+        "weights": weights,
+        "depth": result.depth,
+        "covered": result.covered,
+        "n_cameras": result.n_cameras,
+    }
+
+
+def _render_from_map(rig, frames, depths, camera, config, skip, cache, names) -> RenderResult | None:
+    """The view from the kept blend map when every camera's splat is still valid (same depth, skip, poses and
+    config): a weighted gather of this frame's colours, then the hole fill; None when it must be splatted."""
+    kept = cache.get("_map") if cache is not None else None
+    if kept is None or not names:
+        return None
+    entries = [cache.get(n) for n in names]
+    if any(e is None for e in entries) or tuple(e["version"] for e in entries) != kept["entries"]:
+        return None
+    colours = []
+    for n, e in zip(names, entries, strict=True):
+        sk = None if skip is None else skip.get(n)
+        if (
+            e["depth"] is not depths[n]
+            or e["skip"] is not sk
+            or e["view"] != _view_key(camera, rig.camera(n), config)
+        ):
+            return None
+        hs, ws = depths[n].shape
+        colours.append(resize_to(_image_of(frames[n]), hs, ws))
+    if len({c.shape for c in colours}) != 1:
+        return None
+    image = np.zeros((camera.height, camera.width, 3), np.uint8)
+    _blend_gather(kept["src"], kept["sw"], kept["weights"], np.stack(colours), image)
+    return _finish(image, kept["depth"], kept["covered"], camera, config, kept["n_cameras"])

@@ -172,20 +172,18 @@ def _refill_from_b(
     depth_b,
     mask_b,
     vis_rel,
-    image_b,
     seen,
-    colours,
+    uv,
     i_lo,
     i_hi,
 ):
     """Per A pixel (items i_lo..i_hi of rows/cols): lift through A's depth behind the occluder, move into B,
-    project (OpenCV pinhole distortion), keep it where B sees that surface (B's depth not nearer, not B's occluder)
-    and sample B's colour bilinearly."""
+    project (OpenCV pinhole distortion), keep it where B sees that surface (B's depth not nearer, not B's occluder):
+    ``seen[i]`` and where in B (``uv[i]``, pixels). Depends on the geometry only, not on the frames."""
     dh, dw = depth_a.shape
     hb, wb = depth_b.shape
     sxa, sya = dw / w, dh / h
     sxb, syb = wb / wbc, hb / hbc
-    hi, wi = image_b.shape[0], image_b.shape[1]
     for i in range(i_lo, i_hi):
         r = rows[i]
         c = cols[i]
@@ -209,9 +207,19 @@ def _refill_from_b(
         if depth_b[vb, ub] < pz * (1 - vis_rel) or mask_b[vb, ub]:
             continue
         seen[i] = True
-        # B's colour, bilinear (the weights once for the three channels)
-        xb = min(max(u, 0.0), wi - 1.0)
-        yb = min(max(v, 0.0), hi - 1.0)
+        uv[i, 0] = u
+        uv[i, 1] = v
+
+
+@njit(cache=True, nogil=True)
+def _sample_b(image_b, seen, uv, colours, i_lo, i_hi):
+    """B's colour at ``uv`` of the seen items i_lo..i_hi, bilinear (the weights once for the three channels)."""
+    hi, wi = image_b.shape[0], image_b.shape[1]
+    for i in range(i_lo, i_hi):
+        if not seen[i]:
+            continue
+        xb = min(max(uv[i, 0], 0.0), wi - 1.0)
+        yb = min(max(uv[i, 1], 0.0), hi - 1.0)
         x0 = int(xb)
         y0 = int(yb)
         x1 = min(x0 + 1, wi - 1)
@@ -376,12 +384,17 @@ def remove_occluder(
     depth_b: np.ndarray | None,
     mask_b: np.ndarray | None = None,
     config: OccluderConfig = OccluderConfig(),
+    cache: dict | None = None,
 ) -> OccluderResult:
     """Refill the occluder pixels ``mask_a`` of ``image_a`` from camera B.
 
     ``depth_behind_a``: A's dense depth without the occluder (metres, any resolution); ``depth_b``: B's dense depth
     with it (any resolution); ``mask_b``: B's occluder pixels (at ``depth_b``'s resolution). Without B (``None``)
     every masked pixel is filled from its surroundings. Never raises on missing data: it counts.
+
+    ``cache``: a dict kept by the caller between frames. While ``mask_a``, both depths and ``mask_b`` are the same
+    objects (so never edit them in place) and the cameras and config are unchanged, which pixel of B each masked
+    pixel shows is kept and only B's colours are sampled again; the result is the one a full refill gives.
     """
     h, w = image_a.shape[:2]
     g = _mask_geometry(mask_a, h, w, max(0, int(config.feather_px)))
@@ -396,33 +409,65 @@ def remove_occluder(
         mb = np.zeros((hb, wb), np.bool_) if mask_b is None else np.asarray(mask_b, bool)
         if mb.shape != (hb, wb):
             mb = cv2.resize(mb.astype(np.uint8), (wb, hb), interpolation=cv2.INTER_NEAREST).astype(bool)
-        b_from_a = camera_b.camera_from_world @ camera_a.world_from_camera
-        d12 = np.zeros(12)
-        d12[: camera_b.dist.size] = camera_b.dist
+        key = (
+            id(mask_a),
+            id(depth_behind_a),
+            id(depth_b),
+            id(mask_b),
+            camera_a.K.tobytes(),
+            camera_a.camera_from_world.tobytes(),
+            camera_b.K.tobytes(),
+            camera_b.camera_from_world.tobytes(),
+            camera_b.dist.tobytes(),
+            (h, w),
+            config,
+        )
+        kept = cache.get("refill") if cache is not None else None
+        # the objects of the key are held by the kept entry, so their ids cannot be reused while it lives
+        if kept is not None and kept["key"] == key:
+            seen, uv = kept["seen"], kept["uv"]
+        else:
+            uv = np.zeros((rows.size, 2), np.float64)
+            b_from_a = camera_b.camera_from_world @ camera_a.world_from_camera
+            d12 = np.zeros(12)
+            d12[: camera_b.dist.size] = camera_b.dist
+            run_in_bands(
+                _refill_from_b,
+                rows.size,
+                config.threads,
+                rows.size,
+                20_000,
+                rows,
+                cols,
+                h,
+                w,
+                normalised_grid(camera_a, h, w),
+                np.ascontiguousarray(depth_behind_a, dtype=np.float32),
+                np.ascontiguousarray(b_from_a[:3, :3]),
+                np.ascontiguousarray(b_from_a[:3, 3]),
+                camera_b.K,
+                d12,
+                camera_b.has_distortion,
+                camera_b.width,
+                camera_b.height,
+                np.ascontiguousarray(depth_b, dtype=np.float32),
+                np.ascontiguousarray(mb),
+                float(config.visibility_rel),
+                seen,
+                uv,
+            )
+            if cache is not None:
+                held = (mask_a, depth_behind_a, depth_b, mask_b)
+                cache["refill"] = {"key": key, "held": held, "seen": seen, "uv": uv}
         run_in_bands(
-            _refill_from_b,
+            _sample_b,
             rows.size,
             config.threads,
             rows.size,
-            20_000,
-            rows,
-            cols,
-            h,
-            w,
-            normalised_grid(camera_a, h, w),
-            np.ascontiguousarray(depth_behind_a, dtype=np.float32),
-            np.ascontiguousarray(b_from_a[:3, :3]),
-            np.ascontiguousarray(b_from_a[:3, 3]),
-            camera_b.K,
-            d12,
-            camera_b.has_distortion,
-            camera_b.width,
-            camera_b.height,
-            np.ascontiguousarray(depth_b, dtype=np.float32),
-            np.ascontiguousarray(mb),
-            float(config.visibility_rel),
+            50_000,
             np.ascontiguousarray(image_b),
             seen,
+            uv,
             colours,
         )
     r0, r1, c0, c1 = g["bbox"]

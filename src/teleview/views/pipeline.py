@@ -261,6 +261,8 @@ class ViewPipeline:
         self._dense: dict[str, tuple[tuple, np.ndarray]] = {}
         #: novel view -> its splat cache (views.novel.splat_camera)
         self._splats: dict[str, dict] = {}
+        #: the occluder refill's geometry (views.occluder.remove_occluder)
+        self._refill: dict = {}
         #: camera -> its frame at depth resolution, made this frame by the scan work's completion
         self._fresh_smalls: dict[str, np.ndarray] = {}
 
@@ -309,7 +311,7 @@ class ViewPipeline:
         self._work = None
         self._work_key = None
         self._dense = {}
-        self._splats = {}
+        self._splats, self._refill = {}, {}
 
     def warm_up(self) -> None:
         """Run every stage once on synthetic data of the real sizes, so no frame of the stream waits for numba."""
@@ -339,7 +341,7 @@ class ViewPipeline:
             self.process(frames, scan)
         self.process(frames, None)  # a frame between scans: the kept depth and splats
         self.filter, self._scan, self.frames_processed = state
-        self._work, self._work_key, self._dense, self._splats = None, None, {}, {}
+        self._work, self._work_key, self._dense, self._splats, self._refill = None, None, {}, {}, {}
 
     # -- the loop ---------------------------------------------------------------------------------------------
     def _stage(self, name, flags, fn, *args, **kwargs):
@@ -615,6 +617,7 @@ class ViewPipeline:
                     depths[b] if have_b else None,
                     masks_small.get(b) if have_b else None,
                     self._occ_cfg,
+                    self._refill,
                 )
                 if res is not None:
                     augmented = res.image
