@@ -262,11 +262,6 @@ def test_binary_rig_file_is_one_line_naming_the_file(tmp_path):
     assert_user_error(proc, str(rig), "UTF-8")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="transport.topology.load_topology reads the file with read_text() and lets UnicodeDecodeError out; "
-    "it should raise TopologyError naming the file (teleview.files.read_text does); remove this mark then",
-)
 def test_binary_topology_file_is_one_line_naming_the_file(tmp_path):
     topo = tmp_path / "topology.toml"
     topo.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff" * 30)

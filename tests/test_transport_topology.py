@@ -187,7 +187,7 @@ def test_transport_topology_cloud_must_receive_what_it_sends():
 
 def test_transport_topology_not_toml_and_missing_file(tmp_path):
     fails("[hosts\naddress=1", "not valid TOML")
-    with pytest.raises(TopologyError, match="cannot read topology file"):
+    with pytest.raises(TopologyError, match=r"nope\.toml: file not found \(expected a topology TOML file\)"):
         load_topology(tmp_path / "nope.toml")
 
 

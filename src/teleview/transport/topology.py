@@ -56,6 +56,8 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+from teleview.files import FileError, read_text
+
 from .pipelines import DECODERS, ENCODERS, Codec, Link
 
 __all__ = [
@@ -251,9 +253,9 @@ class _Ctx:
 def load_topology(path: str | os.PathLike, *, check_installed: bool = True) -> Topology:
     p = Path(path)
     try:
-        text = p.read_text()
-    except OSError as exc:
-        raise TopologyError(f"{p}: cannot read topology file: {exc.strerror}") from None
+        text = read_text(p, "a topology TOML file")
+    except FileError as exc:
+        raise TopologyError(str(exc)) from None
     return parse_topology(text, str(p), check_installed=check_installed)
 
 
