@@ -35,6 +35,17 @@ def test_demo_headless_writes_frames_with_lidar_points_and_a_summary(tmp_path):
     changed = np.any(plain != drawn, axis=2).mean()
     assert 0.01 < changed < 0.9, changed
     assert summary["cameras"]["cam_a"]["mean_lidar_points_drawn"] > 100
+    # run again into the same folder: refused before any work, nothing of the first run touched; --force writes
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    again = _teleview("demo", "--headless", "--frames", "2", "--out", str(out), "--width", "320", "--height", "180")
+    assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
+    assert len(again.stderr.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    forced = _teleview(
+        "demo", "--headless", "--frames", "2", "--out", str(out), "--width", "320", "--height", "180", "--force"
+    )
+    assert forced.returncode == 0, forced.stderr
+    assert json.loads((out / "summary.json").read_text())["frames_written"] == 4
 
 
 def test_console_headless_writes_every_view_and_timing(tmp_path):

@@ -50,11 +50,21 @@ def console(
         25, "--frames", "-n", min=1, help="Headless: frames of the first camera to process."
     ),
     out: Path = typer.Option(Path("out/console"), "--out", "-o", help="Headless: output folder."),
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="Headless: write into an output folder that is not empty (its files are replaced).",
+    ),
 ) -> None:
     """The operator console: camera views, lidar and derived views live in a browser, with timing and drops."""
     from teleview.cli.sources_cmd import _open
     from teleview.console.run import run_headless, serve
 
+    if headless:
+        from teleview.cli.errors import spec_inputs
+        from teleview.files import check_output
+
+        check_output(out, force=force, inputs=spec_inputs(source), folder=True)
     src = _open(source, None, realtime=not headless)
     if headless:
         snap = run_headless(src, out, frames)

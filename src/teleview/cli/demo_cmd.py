@@ -25,6 +25,11 @@ def demo(
     ),
     frames: int = typer.Option(50, "--frames", "-n", min=1, help="Headless: frames per camera to write."),
     out: Path = typer.Option(Path("out/demo"), "--out", "-o", help="Headless: output folder."),
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="Headless: write into an output folder that is not empty (its files are replaced).",
+    ),
     seed: int = typer.Option(0, help="Simulation seed (the scene and all noise are deterministic)."),
     width: int = typer.Option(1280, help="Camera image width in pixels."),
     height: int = typer.Option(720, help="Camera image height in pixels."),
@@ -49,6 +54,9 @@ def demo(
     from teleview.cli import demo_run
 
     if headless:
+        from teleview.files import check_output
+
+        check_output(out, force=force, folder=True)
         summary = demo_run.run_headless(out, frames=frames, seed=seed, width=width, height=height)
         typer.echo(
             f"wrote {summary['frames_written']} frames from {len(summary['cameras'])} cameras and "
