@@ -158,9 +158,9 @@ def _blend_map(zbufs, winners, rel, src, sw, weights):
 
 @njit(cache=True, nogil=True)
 def _blend_gather(src, sw, weights, colours, out_img):
-    """``_merge``'s colours from a :func:`_blend_map`: the same sums in the same order, so the same bytes."""
+    """``_merge``'s colours from a :func:`_blend_map`: the same sums in the same order, so the same bytes.
+    ``colours``: (K, hs * ws, 3) each source's frame at depth resolution, flattened."""
     k, h, w = src.shape
-    ws = colours.shape[2]
     for r in range(h):
         for c in range(w):
             if sw[r, c] == 0.0:
@@ -171,12 +171,10 @@ def _blend_gather(src, sw, weights, colours, out_img):
             for i in range(k):
                 j = src[i, r, c]
                 if j >= 0:
-                    rr = j // ws
-                    cc = j - rr * ws
                     wi = weights[i]
-                    s0 += wi * colours[i, rr, cc, 0]
-                    s1 += wi * colours[i, rr, cc, 1]
-                    s2 += wi * colours[i, rr, cc, 2]
+                    s0 += wi * colours[i, j, 0]
+                    s1 += wi * colours[i, j, 1]
+                    s2 += wi * colours[i, j, 2]
             out_img[r, c, 0] = np.uint8(min(255.0, s0 / sw[r, c] + 0.5))
             out_img[r, c, 1] = np.uint8(min(255.0, s1 / sw[r, c] + 0.5))
             out_img[r, c, 2] = np.uint8(min(255.0, s2 / sw[r, c] + 0.5))
@@ -574,5 +572,6 @@ def _render_from_map(rig, frames, depths, camera, config, skip, cache, names) ->
     if len({c.shape for c in colours}) != 1:
         return None
     image = np.zeros((camera.height, camera.width, 3), np.uint8)
-    _blend_gather(kept["src"], kept["sw"], kept["weights"], np.stack(colours), image)
+    stacked = np.stack(colours)
+    _blend_gather(kept["src"], kept["sw"], kept["weights"], stacked.reshape(len(colours), -1, 3), image)
     return _finish(image, kept["depth"], kept["covered"], camera, config, kept["n_cameras"])
