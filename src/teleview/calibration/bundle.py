@@ -15,6 +15,9 @@ which covers the usual cases with one structure:
 The gauge is fixed by ``camera_from_rig[0] = I`` and ``rig_from_world[0] = I``: the world frame is mount 0 at
 station 0. Each view's intrinsics come from its intrinsic group ``group[v]`` (a physical camera). Transforms are
 4x4 float64, metres; residuals are pixels.
+
+State vector: the free intrinsic parameters of each group (``free`` masks the layout's parameters; the others keep
+their start values), then mounts 1.., stations 1.., boards 0.., six numbers each (rotation vector, translation).
 """
 
 from __future__ import annotations
@@ -126,7 +129,8 @@ class BundleResult:
     """The solution. ``intrinsics`` (G, P); ``camera_from_rig`` (M, 4, 4); ``rig_from_world`` (S, 4, 4);
     ``world_from_board`` (F, 4, 4); ``residuals_px`` per view (N_v, 2) (observed minus projected, NaN-free);
     ``inliers`` per view (N_v,) bool; ``covariance`` of the free parameters (in ``param_labels`` order);
-    ``sigma_px`` the residual standard deviation the covariance is scaled with."""
+    ``sigma_px`` the residual standard deviation the covariance is scaled with; ``free`` (P,) bool, the intrinsic
+    parameters that were solved for (the others were held at their start values)."""
 
     model: str
     intrinsics: np.ndarray
@@ -141,6 +145,11 @@ class BundleResult:
     rms_px: float
     n_outliers: int
     cost_history: list[float] = field(default_factory=list)
+    free: np.ndarray | None = None
+
+    def _free(self) -> np.ndarray:
+        n = self.intrinsics.shape[1]
+        return np.ones(n, dtype=bool) if self.free is None else np.asarray(self.free, dtype=bool)
 
     def camera_from_board(self, problem: BundleProblem, view: int) -> np.ndarray:
         return (
@@ -150,13 +159,17 @@ class BundleResult:
         )
 
     def intrinsic_std(self, group: int) -> np.ndarray:
-        """Standard deviations of group ``group``'s intrinsic parameters (same order as the parameter vector)."""
-        n = self.intrinsics.shape[1]
-        return np.sqrt(np.clip(np.diag(self.covariance)[group * n : (group + 1) * n], 0, None))
+        """Standard deviations of group ``group``'s intrinsic parameters (same order as the parameter vector;
+        0 for a held parameter)."""
+        return np.sqrt(np.clip(np.diag(self.intrinsic_covariance(group)), 0, None))
 
     def intrinsic_covariance(self, group: int) -> np.ndarray:
-        n = self.intrinsics.shape[1]
-        return self.covariance[group * n : (group + 1) * n, group * n : (group + 1) * n].copy()
+        """(P, P) covariance of group ``group``'s intrinsic parameters (rows and columns of held ones are 0)."""
+        free = self._free()
+        n, k = free.size, int(free.sum())
+        out = np.zeros((n, n))
+        out[np.ix_(free, free)] = self.covariance[group * k : (group + 1) * k, group * k : (group + 1) * k]
+        return out
 
     def pose_std(self, kind: str, index: int) -> np.ndarray | None:
         """Standard deviations (rx, ry, rz rad, tx, ty, tz m) of a free pose (kind 'mount', 'station', 'board')."""
@@ -170,8 +183,13 @@ class BundleResult:
 class _Layout:
     """Where each block of parameters sits in the flat vector."""
 
-    def __init__(self, problem: BundleProblem):
-        self.n_intr = n_params(problem.model)
+    def __init__(self, problem: BundleProblem, free: np.ndarray | None = None):
+        self.free = (
+            np.ones(n_params(problem.model), dtype=bool) if free is None else np.asarray(free, dtype=bool)
+        )
+        if self.free.shape != (n_params(problem.model),):
+            raise ValueError(f"free: expected {n_params(problem.model)} flags, got shape {self.free.shape}")
+        self.n_intr = int(self.free.sum())
         g, m, s, f = problem.n_groups, problem.n_mounts, problem.n_stations, problem.n_boards
         self.g, self.m, self.s, self.f = g, m, s, f
         self.o_intr = 0
@@ -179,7 +197,7 @@ class _Layout:
         self.o_station = self.o_mount + 6 * (m - 1)  # stations 1..s-1
         self.o_board = self.o_station + 6 * (s - 1)
         self.size = self.o_board + 6 * f
-        names = param_names(problem.model)
+        names = [n for n, f in zip(param_names(problem.model), self.free, strict=True) if f]
         self.labels = [f"group{i}.{n}" for i in range(g) for n in names]
         pose = ("rx", "ry", "rz", "tx", "ty", "tz")
         self.labels += [f"mount{i}.{n}" for i in range(1, m) for n in pose]
@@ -188,7 +206,7 @@ class _Layout:
 
     def pack(self, intr, mounts, stations, boards) -> np.ndarray:
         x = np.zeros(self.size)
-        x[: self.o_mount] = np.asarray(intr).ravel()
+        x[: self.o_mount] = np.asarray(intr)[:, self.free].ravel()
         for i in range(1, self.m):
             x[self.o_mount + 6 * (i - 1) : self.o_mount + 6 * i] = _pose_vec(mounts[i])
         for i in range(1, self.s):
@@ -206,8 +224,14 @@ class _Layout:
             v[:] = x[start : start + 6 * count].reshape(-1, 6)
         return rodrigues_batch(v[:, :3]), v[:, 3:]
 
-    def unpack(self, x: np.ndarray):
-        intr = x[: self.o_mount].reshape(self.g, self.n_intr).copy()
+    def intrinsics(self, x: np.ndarray, template: np.ndarray) -> np.ndarray:
+        """(G, P) intrinsics: ``template`` with the free parameters taken from ``x``."""
+        intr = np.array(template, dtype=np.float64)
+        intr[:, self.free] = x[: self.o_mount].reshape(self.g, self.n_intr)
+        return intr
+
+    def unpack(self, x: np.ndarray, template: np.ndarray):
+        intr = self.intrinsics(x, template)
         out = []
         for start, count, fixed in (
             (self.o_mount, self.m, True),
@@ -243,10 +267,14 @@ def bundle_adjust(
     reject_outliers: bool = True,
     outlier_threshold: float = 5.0,
     max_rounds: int = 4,
+    free: np.ndarray | None = None,
 ) -> BundleResult:
     """Refine all parameters from initial values; with ``reject_outliers``, corners whose residual exceeds
-    ``outlier_threshold`` times the robust residual scale (1.4826 MAD) are dropped and the solve repeated."""
-    layout = _Layout(problem)
+    ``outlier_threshold`` times the robust residual scale (1.4826 MAD) are dropped and the solve repeated.
+    ``free`` (P,) bool picks the intrinsic parameters solved for (default all); the others keep their values in
+    ``intrinsics``."""
+    layout = _Layout(problem, free)
+    template = np.array(intrinsics, dtype=np.float64).reshape(layout.g, -1)
     obj = np.concatenate(problem.object_points)
     img = np.concatenate(problem.image_points)
     counts = np.array([len(o) for o in problem.object_points])
@@ -257,7 +285,7 @@ def bundle_adjust(
     def residual_all(x: np.ndarray) -> np.ndarray:
         r, t = _view_transforms(layout, problem, x)
         pc = np.einsum("nij,nj->ni", r[view_of_point], obj) + t[view_of_point]
-        intr = x[: layout.o_mount].reshape(layout.g, layout.n_intr)
+        intr = layout.intrinsics(x, template)
         proj = project_camera_frame(pc, intr[problem.group[view_of_point]], problem.model)
         return proj - img
 
@@ -295,7 +323,7 @@ def bundle_adjust(
     jtj = (jac.T @ jac).toarray()
     cov = np.linalg.pinv(jtj, rcond=1e-15, hermitian=True) * sigma**2
     n_out = int((~inlier).sum())
-    intr, mounts, stations, boards = layout.unpack(x)
+    intr, mounts, stations, boards = layout.unpack(x, template)
     split = np.cumsum(counts)[:-1]
     return BundleResult(
         problem.model,
@@ -311,6 +339,7 @@ def bundle_adjust(
         float(np.sqrt(ssr / len(idx))),
         n_out,
         history,
+        layout.free.copy(),
     )
 
 
@@ -391,7 +420,7 @@ def _levenberg_marquardt(fun, x, rows, cols, colours, size, max_iter: int = 100)
         if not improved:
             break
         x = x + step
-        done = cost - c_new < 1e-10 * cost or np.max(np.abs(step) / (1.0 + np.abs(x))) < 1e-10
+        done = cost - c_new < 1e-14 * cost or np.max(np.abs(step) / (1.0 + np.abs(x))) < 1e-12
         r, cost = r_new, c_new
         lam = max(lam / 10, 1e-9)
         jac = _jacobian(fun, x, rows, cols, colours, size)

@@ -4,10 +4,14 @@
 cameras rigidly mounted on a moving rig) in one bundle adjustment. Start values come from OpenCV
 (``cv2.calibrateCamera`` / ``cv2.fisheye.calibrate`` per camera); the joint refinement, outlier rejection and the
 uncertainties are ours (``bundle``). Board points in metres, pixels in the project convention (OpenCV's).
+
+The lens model (``model``, ``fix``; see :func:`models.lens_model`) chooses the free coefficients (Zhang's
+``k1k2``, ``k1k2k3``, ``pinhole4``, ``pinhole5``, ``rational8``, ``fisheye``) and holds any parameter at a given value.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,7 +20,7 @@ from teleview.geometry import CameraModel, invert
 from teleview.rig import CameraSpec, Rig
 
 from .bundle import BundleProblem, BundleResult, bundle_adjust, initial_chain
-from .models import camera_from_params, check_model, param_names
+from .models import LensModel, camera_from_params, lens_model, param_names
 
 __all__ = [
     "CalibrationError",
@@ -56,7 +60,8 @@ class View:
 @dataclass
 class RigCalibration:
     """A joint calibration. ``cameras[name].world_from_camera`` is ``rig_from_camera`` with the rig frame at the
-    first camera at the first station. ``std[name]`` maps each intrinsic parameter to its standard deviation."""
+    first camera at the first station. ``std[name]`` maps each intrinsic parameter to its standard deviation (0 for
+    a held one). ``model`` is the parameter layout, ``lens`` the lens model solved for (free and held parameters)."""
 
     model: str
     cameras: dict[str, CameraModel]
@@ -68,6 +73,7 @@ class RigCalibration:
     problem: BundleProblem
     result: BundleResult
     views: list[View] = field(repr=False, default_factory=list)
+    lens: LensModel | None = None
 
     def camera_in_world(self, camera: str, station: str) -> np.ndarray:
         """``world_from_camera`` of ``camera`` at rig position ``station`` (world = first camera at first station)."""
@@ -135,20 +141,68 @@ def tilt_spread_deg(camera_from_board: list[np.ndarray]) -> float:
     return float(np.degrees(np.arccos(np.clip(np.abs(n @ n.T), -1, 1).min())))
 
 
-def _opencv_start(obj, img, size, model: str):
-    """Intrinsics (parameter vector) and per-view camera_from_board from OpenCV's calibration."""
+def _opencv_flags(lens: LensModel) -> tuple[int, bool]:
+    """OpenCV's flags for what ``lens`` holds, and whether a held value must come in as a guess
+    (``CALIB_USE_INTRINSIC_GUESS``). Held parameters OpenCV cannot hold alone (one of p1, p2) are left to our
+    solve, which holds them exactly."""
+    import cv2
+
+    held = lens.held_values()
+    fish = lens.layout == "fisheye"
+    ns = cv2.fisheye if fish else cv2
+    flags = ns.CALIB_FIX_SKEW if fish else 0
+    if lens.layout == "rational8":
+        flags |= cv2.CALIB_RATIONAL_MODEL
+    elif lens.layout == "pinhole4":
+        flags |= cv2.CALIB_FIX_K3
+    for i in range(1, 7):
+        if f"k{i}" in held:
+            flags |= getattr(ns, f"CALIB_FIX_K{i}")
+    if "p1" in held and "p2" in held:
+        flags |= cv2.CALIB_FIX_TANGENT_DIST if held["p1"] or held["p2"] else cv2.CALIB_ZERO_TANGENT_DIST
+    if "cx" in held and "cy" in held:
+        flags |= ns.CALIB_FIX_PRINCIPAL_POINT
+    if "fx" in held and "fy" in held:
+        flags |= ns.CALIB_FIX_FOCAL_LENGTH
+    guess = any(v != 0 for v in held.values()) or any(n in held for n in ("fx", "fy", "cx", "cy"))
+    return flags, guess
+
+
+def _opencv_start(obj, img, size, lens: LensModel):
+    """Intrinsics (parameter vector, held parameters at their values) and per-view camera_from_board from OpenCV's
+    calibration with the flags of ``lens``."""
     import cv2
 
     from teleview.geometry import rotation_from_rvec
 
+    model = lens.layout
     o32 = [o.astype(np.float32).reshape(-1, 1, 3) for o in obj]
     i32 = [p.astype(np.float32).reshape(-1, 1, 2) for p in img]
+    flags, guess = _opencv_flags(lens)
+    n = len(lens.names) - 4
+    if guess:
+        # held values go in as the guess: a first solve with the held coefficients at 0 gives the camera matrix
+        p0, _ = _opencv_start(obj, img, size, lens_model(lens.name))
+        p0 = lens.apply_held(
+            np.concatenate([p0, np.zeros(max(0, len(lens.names) - len(p0)))])[: len(lens.names)]
+        )
+        k0 = np.array([[p0[0], 0, p0[2]], [0, p0[1], p0[3]], [0, 0, 1.0]])
+        d0 = np.zeros(4 if model == "fisheye" else max(n, 5))
+        d0[:n] = p0[4:]
     if model == "fisheye":
         crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-10)
-        flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+        flags |= cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC
+        if guess:
+            flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
         try:
             _, k, d, rvecs, tvecs = cv2.fisheye.calibrate(
-                o32, i32, size, None, None, flags=flags, criteria=crit
+                o32,
+                i32,
+                size,
+                k0.copy() if guess else None,
+                d0.reshape(4, 1).copy() if guess else None,
+                flags=flags,
+                criteria=crit,
             )
         except cv2.error:
             # OpenCV's fisheye start fails on some sets: start from a pinhole fit without distortion
@@ -163,10 +217,14 @@ def _opencv_start(obj, img, size, model: str):
             d = np.zeros(4)
         params = np.concatenate([[k[0, 0], k[1, 1], k[0, 2], k[1, 2]], np.ravel(d)[:4]])
     else:
-        flags = {"pinhole4": cv2.CALIB_FIX_K3, "pinhole5": 0, "rational8": cv2.CALIB_RATIONAL_MODEL}[model]
-        _, k, d, rvecs, tvecs = cv2.calibrateCamera(o32, i32, size, None, None, flags=flags)
-        n = {"pinhole4": 4, "pinhole5": 5, "rational8": 8}[model]
+        if guess:
+            flags |= cv2.CALIB_USE_INTRINSIC_GUESS
+            _, k, d, rvecs, tvecs = cv2.calibrateCamera(o32, i32, size, k0.copy(), d0.copy(), flags=flags)
+        else:
+            _, k, d, rvecs, tvecs = cv2.calibrateCamera(o32, i32, size, None, None, flags=flags)
         params = np.concatenate([[k[0, 0], k[1, 1], k[0, 2], k[1, 2]], np.ravel(d)[:n]])
+    # held parameters exactly at their values (OpenCV holds some only approximately or not at all)
+    params = lens.apply_held(params)
     poses = []
     for rv, tv in zip(rvecs, tvecs, strict=True):
         t = np.eye(4)
@@ -179,17 +237,23 @@ def _opencv_start(obj, img, size, model: str):
 def calibrate_rig(
     views: list[View],
     image_sizes: dict[str, tuple[int, int]],
-    model: str = "pinhole5",
+    model: str | LensModel = "pinhole5",
     reject_outliers: bool = True,
     outlier_threshold: float = 5.0,
+    fix: Mapping[str, float] | None = None,
 ) -> RigCalibration:
     """Calibrate all cameras of ``views`` jointly (one bundle adjustment over intrinsics, camera mounts, rig
     positions and board poses). A view's ``station`` names the rig position: views sharing a ``frame`` and a
     ``station`` were taken at the same time by cameras rigidly mounted together; views of one ``frame`` at different
-    stations show the same (static) board placement from another rig position."""
+    stations show the same (static) board placement from another rig position. ``model`` is a named lens model or
+    a :class:`LensModel`; ``fix`` holds parameters at given values (``{"k3": 0.0, "cx": 320.0}``)."""
     import cv2
 
-    check_model(model)
+    try:
+        lens = lens_model(model, fix)
+    except ValueError as exc:
+        raise CalibrationError(str(exc)) from None
+    model = lens.layout
     if not views:
         raise CalibrationError("no views to calibrate from")
     cams = list(dict.fromkeys(v.camera for v in views))
@@ -236,7 +300,7 @@ def calibrate_rig(
         if len(idx) < MIN_VIEWS:
             raise CalibrationError(f"camera {c!r}: {len(idx)} views of the board, need at least {MIN_VIEWS}")
         try:
-            params, poses = _opencv_start([obj[i] for i in idx], [img[i] for i in idx], sizes[c], model)
+            params, poses = _opencv_start([obj[i] for i in idx], [img[i] for i in idx], sizes[c], lens)
         except cv2.error as exc:
             raise CalibrationError(
                 f"camera {c!r}: OpenCV could not start the calibration ({exc.err})"
@@ -251,7 +315,16 @@ def calibrate_rig(
         for i, t in zip(idx, poses, strict=True):
             poses0[i] = t
     mounts, stat, boards = initial_chain(problem, poses0)  # type: ignore[arg-type]
-    res = bundle_adjust(problem, np.array(intr0), mounts, stat, boards, reject_outliers, outlier_threshold)
+    res = bundle_adjust(
+        problem,
+        np.array(intr0),
+        mounts,
+        stat,
+        boards,
+        reject_outliers,
+        outlier_threshold,
+        free=lens.free_mask(),
+    )
     names = param_names(model)
     cameras, std, rms = {}, {}, {}
     for gi, c in enumerate(cams):
@@ -262,21 +335,24 @@ def calibrate_rig(
         std[c] = {n: float(s) for n, s in zip(names, sd, strict=True)}
         r = np.concatenate([res.residuals_px[i][res.inliers[i]] for i in np.flatnonzero(group == gi)])
         rms[c] = float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
-    return RigCalibration(model, cameras, std, rms, cams, stations, frames, problem, res, list(views))
+    return RigCalibration(model, cameras, std, rms, cams, stations, frames, problem, res, list(views), lens)
 
 
 def calibrate(
     object_points,
     image_points,
     image_size: tuple[int, int],
-    model: str = "pinhole5",
+    model: str | LensModel = "pinhole5",
     name: str = "camera",
     reject_outliers: bool = True,
     outlier_threshold: float = 5.0,
+    fix: Mapping[str, float] | None = None,
 ) -> CameraCalibration:
     """Calibrate one camera from per-view correspondences: ``object_points[i]`` (N_i, 3) board points in metres,
-    ``image_points[i]`` (N_i, 2) pixels, ``image_size`` (width, height). ``model`` is one of
-    ``pinhole4``, ``pinhole5``, ``rational8``, ``fisheye`` (see ``models``)."""
+    ``image_points[i]`` (N_i, 2) pixels, ``image_size`` (width, height). ``model`` is a named lens model:
+    ``k1k2`` (Zhang's), ``k1k2k3``, ``pinhole4``, ``pinhole5``, ``rational8``, ``fisheye``, or a
+    :class:`~teleview.calibration.models.LensModel`; ``fix`` holds parameters at given values, e.g.
+    ``{"k3": 0.0}`` or ``{"cx": 319.5, "cy": 239.5}`` (see :func:`~teleview.calibration.models.lens_model`)."""
     if len(object_points) != len(image_points):
         raise CalibrationError(
             f"{len(object_points)} object-point sets but {len(image_points)} image-point sets"
@@ -284,7 +360,7 @@ def calibrate(
     views = [
         View(name, str(i), o, p) for i, (o, p) in enumerate(zip(object_points, image_points, strict=True))
     ]
-    rig = calibrate_rig(views, {name: image_size}, model, reject_outliers, outlier_threshold)
+    rig = calibrate_rig(views, {name: image_size}, model, reject_outliers, outlier_threshold, fix)
     res, prob = rig.result, rig.problem
     per_view = np.array(
         [

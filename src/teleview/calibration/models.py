@@ -8,15 +8,34 @@ Parameter vector per camera: ``fx, fy, cx, cy`` (pixels) then the distortion coe
 - ``fisheye``: k1 k2 k3 k4 (OpenCV's fisheye / Kannala-Brandt model)
 
 ``cv2.projectPoints`` / ``cv2.fisheye.projectPoints`` are the oracles for :func:`project_normalised`.
+
+A :class:`LensModel` is what a calibration solves for: one of these parameter layouts, the parameters it leaves
+free, and the values it holds the others at (OpenCV's ``CALIB_FIX_K1`` .. ``CALIB_FIX_K6``,
+``CALIB_ZERO_TANGENT_DIST``, ``CALIB_FIX_TANGENT_DIST``, ``CALIB_FIX_PRINCIPAL_POINT``, ``CALIB_FIX_FOCAL_LENGTH``
+with ``CALIB_USE_INTRINSIC_GUESS`` for a given value; mrcal's lens models choose their coefficients the same way).
+Named lens models (:data:`LENS_MODELS`):
+
+- ``k1k2``: k1 k2 (Zhang's model; p1 p2 k3 held at 0), as OpenCV's ``CALIB_ZERO_TANGENT_DIST | CALIB_FIX_K3``
+- ``k1k2k3``: k1 k2 k3 (radial only; ``CALIB_ZERO_TANGENT_DIST``)
+- ``pinhole4``: k1 k2 p1 p2 (``CALIB_FIX_K3``; Bouguet's toolbox default)
+- ``pinhole5``: k1 k2 p1 p2 k3 (OpenCV's default)
+- ``rational8``: k1 .. k6 and p1 p2 (``CALIB_RATIONAL_MODEL``)
+- ``fisheye``: k1 .. k4 of ``cv2.fisheye``
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
 from teleview.geometry import FISHEYE, PINHOLE, CameraModel
 
 __all__ = [
+    "LENS_MODELS",
+    "LensModel",
+    "lens_model",
     "MODELS",
     "param_names",
     "n_params",
@@ -31,6 +50,119 @@ MODELS = {
     "rational8": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
     "fisheye": ("k1", "k2", "k3", "k4"),
 }
+
+
+#: named lens models: (parameter layout, the distortion coefficients left free); the layout's other coefficients
+#: are held at 0 unless fixed to another value
+LENS_MODELS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "k1k2": ("pinhole4", ("k1", "k2")),
+    "k1k2k3": ("pinhole5", ("k1", "k2", "k3")),
+    "pinhole4": ("pinhole4", MODELS["pinhole4"]),
+    "pinhole5": ("pinhole5", MODELS["pinhole5"]),
+    "rational8": ("rational8", MODELS["rational8"]),
+    "fisheye": ("fisheye", MODELS["fisheye"]),
+}
+#: other names accepted for the named lens models
+LENS_MODEL_ALIASES = {
+    "zhang": "k1k2",
+    "k1k2p1p2": "pinhole4",
+    "k1k2p1p2k3": "pinhole5",
+    "rational": "rational8",
+}
+#: pinhole layouts, smallest first: fixing a coefficient a layout lacks moves to the next that has it
+_PINHOLE_LAYOUTS = ("pinhole4", "pinhole5", "rational8")
+
+
+@dataclass(frozen=True)
+class LensModel:
+    """What a calibration solves for: the parameter ``layout`` (a key of :data:`MODELS`), the ``free`` parameter
+    names (of ``param_names(layout)``) and ``held``, the value of every other parameter (distortion coefficients
+    default to 0; a held fx, fy, cx or cy needs a value). ``name`` is the named model it started from."""
+
+    name: str
+    layout: str
+    free: tuple[str, ...]
+    held: tuple[tuple[str, float], ...] = ()
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return param_names(self.layout)
+
+    def free_mask(self) -> np.ndarray:
+        """(P,) bool over ``param_names(layout)``: True where the parameter is solved for."""
+        return np.array([n in self.free for n in self.names])
+
+    def held_values(self) -> dict[str, float]:
+        """Every held parameter and its value."""
+        return dict(self.held)
+
+    def apply_held(self, params: np.ndarray) -> np.ndarray:
+        """``params`` (P,) with the held parameters set to their values."""
+        out = np.array(params, dtype=np.float64)
+        for n, v in self.held:
+            out[self.names.index(n)] = v
+        return out
+
+    def describe(self) -> str:
+        """One line: the model's name, the free coefficients and the held ones, e.g.
+        ``k1k2 (free k1 k2; held p1 = 0, p2 = 0, k3 = 0)``."""
+        held = [f"{n} = {v:g}" for n, v in self.held]
+        if self.layout == "pinhole4":
+            held.append("k3 = 0")
+        free = [n for n in self.free if n not in ("fx", "fy", "cx", "cy")]
+        text = f"{self.name} (free {' '.join(free) or 'no distortion'}"
+        return text + (f"; held {', '.join(held)})" if held else ")")
+
+
+def lens_model(model: str | LensModel = "pinhole5", fix: Mapping[str, float] | None = None) -> LensModel:
+    """The :class:`LensModel` of a named model (:data:`LENS_MODELS` or an alias) with the parameters in ``fix``
+    held at the given values: any distortion coefficient of OpenCV's order (k1 k2 p1 p2 k3 k4 k5 k6, or the
+    fisheye k1 .. k4) and fx, fy, cx, cy. Fixing a pinhole coefficient the named model lacks (k3 of ``k1k2``, k4 of
+    ``pinhole5``) holds it at that value in the next larger layout. Raises ValueError on an unknown name or a
+    value that is not finite."""
+    if isinstance(model, LensModel):
+        base = model
+    else:
+        key = LENS_MODEL_ALIASES.get(str(model), str(model))
+        if key not in LENS_MODELS:
+            names = sorted(LENS_MODELS) + sorted(LENS_MODEL_ALIASES)
+            raise ValueError(f"lens model must be one of {', '.join(names)}, got {model!r}")
+        layout, free_dist = LENS_MODELS[key]
+        free = ("fx", "fy", "cx", "cy") + free_dist
+        held = tuple((n, 0.0) for n in MODELS[layout] if n not in free_dist)
+        base = LensModel(key, layout, free, held)
+    if not fix:
+        return base
+    layout, free, held = base.layout, list(base.free), dict(base.held)
+    for n, v in fix.items():
+        try:
+            value = float(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"fixed {n}: expected a number, got {v!r}") from None
+        if not np.isfinite(value):
+            raise ValueError(f"fixed {n}: expected a finite number, got {v!r}")
+        if n not in param_names(layout):
+            bigger = [m for m in _PINHOLE_LAYOUTS if n in param_names(m)]
+            if layout not in _PINHOLE_LAYOUTS or not bigger:
+                raise ValueError(
+                    f"fixed {n}: not a parameter of the {base.name} lens model "
+                    f"(its parameters: {' '.join(param_names(layout))})"
+                )
+            # the next larger layout (they are nested): its extra coefficients are held at 0 unless fixed
+            old, layout = layout, bigger[0]
+            for extra in param_names(layout):
+                if extra not in param_names(old):
+                    held.setdefault(extra, 0.0)
+        held[n] = value
+        if n in free:
+            free.remove(n)
+    order = param_names(layout)
+    return LensModel(
+        base.name,
+        layout,
+        tuple(n for n in order if n in free),
+        tuple((n, held[n]) for n in order if n in held),
+    )
 
 
 def check_model(model: str) -> str:
