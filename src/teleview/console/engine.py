@@ -157,6 +157,9 @@ class ConsoleEngine:
         for t in self._threads:
             t.join(timeout=5)
         self.source.close()
+        close = getattr(self.producer, "close", None)
+        if close is not None:
+            close()
         for enc in [*self._encoders.values(), *self._low.values()]:
             enc.close()
 

@@ -73,7 +73,10 @@ def serve(
         token = make_token()
     tune_allocator()
     engine = ConsoleEngine(
-        source, make_producer(source.rig), on_chunk=lambda *_: None, view_rate_hz=view_rate_hz
+        source,
+        make_producer(source.rig, scan_thread=True),
+        on_chunk=lambda *_: None,
+        view_rate_hz=view_rate_hz,
     )
     server = ConsoleServer(engine, host, port, token, allow_hosts)
 

@@ -1,7 +1,13 @@
 """The console's derived views from teleview.views.ViewPipeline: the augmented view (occluder removed; a rig without
 an occluder shows camera A as it is), the two novel views, and camera A's completed depth, with the pipeline's
 per-stage timings. Frames that carry their own rig (``Frame.rig``) re-target the pipeline, and ``streams`` then
-holds the new sizes."""
+holds the new sizes.
+
+With ``scan_thread`` (the live console) the work of each new scan (projection, pierce-through removal, ground,
+completion, the occluder refill's and the novel views' geometry) runs on its own thread, in a second pipeline, while
+the frames go on through the first with the geometry of the last scan that is ready: a frame never waits for a
+scan, and the views follow the cameras. A scan that arrives while the last one is still being worked on waits;
+a newer one replaces it."""
 
 from __future__ import annotations
 
@@ -34,7 +40,7 @@ def colourise_depth(depth_m: np.ndarray, max_depth_m: float = 30.0) -> np.ndarra
 class ViewPipelineProducer:
     """Adapts ViewPipeline to the console: stream names, toggles and draggable novel-view poses."""
 
-    def __init__(self, rig: Rig, config: PipelineConfig | None = None):
+    def __init__(self, rig: Rig, config: PipelineConfig | None = None, scan_thread: bool = False):
         self.pipeline = ViewPipeline(rig, config or PipelineConfig())
         p = self.pipeline
         self._novel_key = {f"novel_{k}": k for k in p.novel_cameras}
@@ -47,6 +53,18 @@ class ViewPipelineProducer:
         self.augmentations = {name: p.enabled[stage] for name, stage in TOGGLES.items()}
         self.last_counts: dict[str, int] = {}
         self.last_flags: list[str] = []
+        self._bg: ViewPipeline | None = None
+        if scan_thread:
+            self._bg = ViewPipeline(rig, config or PipelineConfig(), warm_up=False)
+            self._scan_cv = threading.Condition()
+            self._pending: tuple | None = None  # (frames, scan) waiting for the scan thread
+            self._busy = False
+            self._ready: dict | None = None  # the scan thread's finished state, for the frame path to adopt
+            self._scan_ms: dict[str, float] = {}
+            self._closing = False
+            self._bg_lock = threading.Lock()  # the scan thread's pipeline: its work, or a page's change to it
+            self._worker = threading.Thread(target=self._scan_loop, name="teleview-scan", daemon=True)
+            self._worker.start()
 
     def _follow_rig(self) -> None:
         """Stream sizes and the novel views' home poses from the pipeline's (current) rig; the page's offsets
@@ -69,7 +87,15 @@ class ViewPipelineProducer:
     def set_augmentation(self, name: str, enabled: bool) -> None:
         with self._lock:
             self.augmentations[name] = enabled
-            self.pipeline.enabled[TOGGLES[name]] = enabled
+            for p in self._pipelines():
+                p.enabled[TOGGLES[name]] = enabled
+
+    def _pipelines(self):
+        """The frame path's pipeline, and the scan thread's (while it is not working on a scan)."""
+        yield self.pipeline
+        if self._bg is not None:
+            with self._bg_lock:
+                yield self._bg
 
     def set_novel_pose(self, view: str, offsets: dict) -> None:
         """Offsets from the view's home pose: yaw about rig z and pitch about the camera's x at the camera centre,
@@ -77,7 +103,8 @@ class ViewPipelineProducer:
         with self._lock:
             pose = self._pose(view, offsets)
             self.novel_views[view] = dict(offsets)
-            self.pipeline.set_novel_pose(self._novel_key[view], pose)
+            for p in self._pipelines():
+                p.set_novel_pose(self._novel_key[view], pose)
 
     def _pose(self, view: str, offsets: dict) -> np.ndarray:
         home = self.home[view]
@@ -96,7 +123,15 @@ class ViewPipelineProducer:
             if rig is not self.rig:  # frames with their own rig (KITTI object frames): sizes and poses follow
                 self.pipeline.set_rig(rig)
                 self._follow_rig()
+            scan_ms: dict[str, float] = {}
+            if self._bg is not None and rig is self._bg.rig:
+                if scan is not None:
+                    self._submit(frames, scan)
+                    scan = None
+                scan_ms = self._adopt()
             res = self.pipeline.process(frames, scan)
+            if scan_ms:  # the per-scan stages ran on the scan thread: report their times
+                res.stage_ms.update(scan_ms)
         self.last_counts, self.last_flags = res.counts, res.flags
         out: dict[str, np.ndarray] = {}
         if res.augmented is not None:
@@ -108,3 +143,56 @@ class ViewPipelineProducer:
         if depth is not None:
             out["depth"] = colourise_depth(depth)
         return out, {f"{k}_ms": v for k, v in res.stage_ms.items()}
+
+    # -- the scan thread ----------------------------------------------------------------------------------------
+    def _submit(self, frames: dict[str, Frame], scan: Scan) -> None:
+        with self._scan_cv:
+            self._pending = (dict(frames), scan)  # a newer scan replaces one still waiting
+            self._scan_cv.notify()
+
+    def _scan_loop(self) -> None:
+        bg = self._bg
+        while True:
+            with self._scan_cv:
+                while self._pending is None and not self._closing:
+                    self._scan_cv.wait()
+                if self._closing:
+                    return
+                (frames, scan), self._pending = self._pending, None
+                self._busy = True
+            try:
+                with self._bg_lock:
+                    res = bg.process(frames, scan)  # the scan's work and, for its frames, the views' geometry
+                    state = bg.handoff()
+                stages = ("filter", "project", "pierce", "ground", "complete")
+                ms = {k: v for k, v in res.stage_ms.items() if k in stages}
+                with self._scan_cv:
+                    self._ready = {"state": state, "ms": ms}
+            finally:
+                with self._scan_cv:
+                    self._busy = False
+                    self._scan_cv.notify_all()
+
+    def _adopt(self) -> dict[str, float]:
+        """Take over the scan thread's finished state (its scan, depths and geometry caches), if any; the per-scan
+        stage times of the last scan worked on."""
+        with self._scan_cv:
+            ready, self._ready = self._ready, None
+        if ready is not None:
+            self.pipeline.adopt(ready["state"])
+            self._scan_ms = ready["ms"]
+        return dict(self._scan_ms)
+
+    def wait_scans(self, timeout_s: float = 30.0) -> bool:
+        """Block until the scan thread has worked on every scan given so far (for tests and lossless runs)."""
+        if self._bg is None:
+            return True
+        with self._scan_cv:
+            return self._scan_cv.wait_for(lambda: self._pending is None and not self._busy, timeout_s)
+
+    def close(self) -> None:
+        if self._bg is not None:
+            with self._scan_cv:
+                self._closing = True
+                self._scan_cv.notify_all()
+            self._worker.join(timeout=10)

@@ -304,6 +304,24 @@ class ViewPipeline:
             )
         self.novel_cameras[name] = base.with_pose(np.asarray(rig_from_camera, dtype=np.float64))
 
+    #: what one scan's work leaves for the frames: handed from a pipeline that works on scans to one that makes
+    #: the views (:meth:`handoff`, :meth:`adopt`)
+    _SCAN_STATE = ("_scan", "_scan_counts", "_plane", "_work", "_work_key", "_dense", "_splats", "_refill")
+
+    def handoff(self) -> dict:
+        """This pipeline's state of its last scan (the scan, its work, completed depths and the views' kept
+        geometry), for another pipeline of the same rig to :meth:`adopt`; this one starts new caches, so it never
+        changes what it handed over."""
+        state = {k: getattr(self, k) for k in self._SCAN_STATE}
+        self._dense, self._splats, self._refill = {}, {}, {}
+        return state
+
+    def adopt(self, state: dict) -> None:
+        """Make the views from another pipeline's last scan (see :meth:`handoff`): the next :meth:`process` without
+        a scan uses its depths and geometry as its own."""
+        for k in self._SCAN_STATE:
+            setattr(self, k, state[k])
+
     def reset(self) -> None:
         """Forget the lidar history (after a seek or a gap in the stream)."""
         self.filter.reset()
