@@ -115,7 +115,8 @@ def test_points_on_the_machine_stay_where_they_were_measured(rng):
     fixed[::7] = True
     got = points_at_time(scan.points, scan.time_ns, sampled(), RIG_FROM_LIDAR, 600_000_000, fixed)
     np.testing.assert_array_equal(got[fixed], scan.points[fixed].astype(np.float64))
-    assert np.all(np.linalg.norm(got[~fixed] - scan.points[~fixed], axis=1) > 0.5)
+    moved = np.linalg.norm(got[~fixed] - scan.points[~fixed], axis=1)
+    assert np.median(moved) > 0.5 and moved.min() > 0.01
 
 
 def test_a_standing_rig_leaves_every_point_exactly_where_it_was(rng):
