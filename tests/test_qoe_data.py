@@ -7,7 +7,14 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from teleview.qoe.data import QoEDataError, load_table, read_table, validate, write_table
+from teleview.qoe.data import (
+    QoEDataError,
+    load_table,
+    missing_observations,
+    read_table,
+    validate,
+    write_table,
+)
 from teleview.qoe.plan import load_study, make_plan
 from teleview.qoe.simulate import simulate
 
@@ -46,10 +53,10 @@ def test_csv_and_parquet_round_trip(tmp_path, study, plan, table):
     assert len(a) == len(table)
 
 
-def _fault(tmp_path, study, plan, df, match):
+def _fault(tmp_path, study, plan, df, match, complete=False):
     path = _csv(tmp_path, df)
     with pytest.raises(QoEDataError, match=match) as info:
-        load_table(path, study, plan)
+        load_table(path, study, plan, complete=complete)
     assert str(path) in str(info.value)
     return info.value
 
@@ -101,7 +108,40 @@ def test_value_not_a_number_and_empty(tmp_path, study, plan, table):
     df.loc[5, "value"] = "four"
     df.loc[9, "value"] = ""
     err = _fault(tmp_path, study, plan, df, r"row 6, column 'value': value 'four' is not a number")
-    assert "row 10, column 'value': value empty" in str(err)
+    assert "row 10" not in str(err)  # an empty value is a missing vote, allowed ...
+    err = _fault(
+        tmp_path, study, plan, df, r"row 6, column 'value': value 'four' is not a number", complete=True
+    )
+    assert "row 10, column 'value': value empty" in str(err)  # ... unless the table must be complete
+
+
+def test_a_missing_vote_is_kept_and_counted(tmp_path, study, plan, table):
+    df = table.copy().astype({"value": object})
+    i = df.index[(df.measure == "task_difficulty") & (df.phase == "test")][3]
+    df.loc[i, "value"] = ""
+    typed = load_table(_csv(tmp_path, df), study, plan)
+    assert len(typed) == len(df) and typed["value"].isna().sum() == 1
+    miss = missing_observations(typed, study, plan)
+    assert miss[["participant", "measure", "reason"]].values.tolist() == [
+        [df.loc[i, "participant"], "task_difficulty", "empty value"]
+    ]
+
+
+def test_censored_column(tmp_path, study, plan, table):
+    df = table.copy()
+    df["censored"] = 0
+    t = df.index[(df.measure == "time_to_target_s") & (df.phase == "test")][0]
+    df.loc[t, ["value", "censored"]] = [120.0, 1]
+    typed = load_table(_csv(tmp_path, df), study, plan)
+    assert typed["censored"].dtype == bool and typed["censored"].tolist() == (df["censored"] == 1).tolist()
+    r = df.index[df.measure == "task_difficulty"][0]
+    df.loc[r, "censored"] = 1
+    df["censored"] = df["censored"].astype(object)
+    df.loc[t + 1, "censored"] = "maybe"
+    err = _fault(
+        tmp_path, study, plan, df, rf"row {r + 1}, column 'censored': censored on rating 'task_difficulty'"
+    )
+    assert f"row {t + 2}, column 'censored': censored 'maybe'" in str(err)
 
 
 def test_unknown_participant(tmp_path, study, plan, table):
@@ -146,8 +186,20 @@ def test_missing_cell(tmp_path, study, plan, table):
         df[~drop],
         r"no test observation of 'task_accomplishment' for participant "
         r"P02 in condition viewpoint=ground, augmentation=A3",
+        complete=True,
     )
     assert [x.kind for x in err.issues] == ["missing_cell"]
+    # without complete=True the table is accepted and the missing cell listed, with its planned trial
+    typed = load_table(_csv(tmp_path, df[~drop]), study, plan)
+    miss = missing_observations(typed, study, plan)
+    trial = int(plan[(plan.participant == "P02") & (plan.viewpoint == "ground") & (plan.augmentation == "A3")
+                     & (plan.phase == "test")]["trial"].iloc[0])  # fmt: skip
+    assert miss[["participant", "trial", "measure", "reason"]].values.tolist() == [
+        ["P02", trial, "task_accomplishment", "no row"]
+    ]
+    assert missing_observations(typed, study)[["participant", "measure"]].values.tolist() == [
+        ["P02", "task_accomplishment"]
+    ]
 
 
 def test_unknown_level_and_plan_mismatch(tmp_path, study, plan, table):

@@ -48,7 +48,7 @@ def _participants(n: int) -> int:
     return n
 
 
-def _load_inputs(data: Path, study: Path | None, plan: Path | None):
+def _load_inputs(data: Path, study: Path | None, plan: Path | None, complete: bool = False, with_plan=False):
     from teleview.qoe.data import QoEDataError, load_table
     from teleview.qoe.plan import StudyError, load_study
 
@@ -58,10 +58,37 @@ def _load_inputs(data: Path, study: Path | None, plan: Path | None):
         fail(str(exc))
     pl = _read_plan(plan) if plan is not None else None
     try:
-        table = load_table(data, st, pl)
+        table = load_table(data, st, pl, complete=complete)
     except (QoEDataError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
-    return table, st
+    return (table, st, pl) if with_plan else (table, st)
+
+
+def _console():
+    """A console as wide as the terminal (80 columns when output is not a terminal); tables fold long words."""
+    from rich.console import Console
+
+    return Console()
+
+
+def _table(title: str, columns: list[str], rows: list[list[str]]):
+    """A rich table whose columns are never narrower than their longest word (so a level name is never cut or
+    split); on a terminal too narrow even for that, words fold rather than end in an ellipsis."""
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    widths = [max((len(w) for cell in [c, *[r[i] for r in rows]] for w in str(cell).split()), default=1)
+              for i, c in enumerate(columns)]  # fmt: skip
+    fits = sum(widths) + 2 * len(columns) <= Console().width
+    for i, c in enumerate(columns):
+        t.add_column(
+            c, overflow="fold", justify="left" if i == 0 else "right", min_width=widths[i] if fits else None
+        )
+    for r in rows:
+        t.add_row(*r)
+    return t
 
 
 def _ci_method(ci: str) -> None:
@@ -117,10 +144,18 @@ def simulate_cmd(
     participants: int = typer.Option(27, "--participants", "-n", min=1),
     drop: float = typer.Option(1.5, help="rating units lost at the first factor's second level"),
     recovery: float = typer.Option(0.4, help="share of that loss the second factor's other levels recover"),
+    failed: float = typer.Option(
+        0.0,
+        help="share of attempts (0-1) that end at --attempt-limit without reaching the target: time_to_target_s "
+        "recorded there with censored = 1, counts 0, other task metrics not written",
+    ),
+    missing: float = typer.Option(0.0, help="share of rating answers (0-1) left missing"),
+    attempt_limit: float = typer.Option(120.0, help="attempt limit, seconds"),
     seed: int = typer.Option(0),
     force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
-    """Write synthetic study data (ratings, task metrics, SSQ) to try the tools or rehearse an analysis."""
+    """Write synthetic study data (ratings, task metrics, SSQ) to try the tools or rehearse an analysis, with
+    failed attempts and missing answers if asked."""
 
     import math
 
@@ -133,6 +168,11 @@ def simulate_cmd(
     for name, v in (("--drop", drop), ("--recovery", recovery)):
         if not (math.isfinite(v) and abs(v) <= 100):
             fail(f"{name} must be a finite number of rating units (|x| <= 100), got {v}")
+    for name, v in (("--failed", failed), ("--missing", missing)):
+        if not 0 <= v <= 1:
+            fail(f"{name} must be a share from 0 to 1, got {v}")
+    if not (math.isfinite(attempt_limit) and 0 < attempt_limit <= 1e6):
+        fail(f"--attempt-limit must be in (0, 1000000] seconds, got {attempt_limit}")
     if not 0 <= seed < 2**63:
         fail(f"--seed must be 0 to 2**63 - 1, got {seed}")
     if out.suffix.lower() not in (".csv", ".parquet", ".pq"):
@@ -143,10 +183,23 @@ def simulate_cmd(
     except StudyError as exc:
         fail(str(exc))
     pl = _read_plan(plan) if plan else make_plan(st, participants)
-    table = simulate(st, pl, SimulationSettings(first_factor_drop=drop, recovery=recovery, seed=seed))
+    settings = SimulationSettings(
+        first_factor_drop=drop,
+        recovery=recovery,
+        seed=seed,
+        failed_attempts=failed,
+        missing_votes=missing,
+        attempt_limit_s=attempt_limit,
+    )
+    table = simulate(st, pl, settings)
     write_table(table, out)
+    extra = ""
+    if "censored" in table.columns:
+        extra += f", {int(table['censored'].sum())} not reached within {attempt_limit:g} s (censored)"
+    if missing > 0:
+        extra += f", {int(table['value'].isna().sum())} empty answers"
     typer.echo(
-        f"{out}: {len(table)} observations of {table['participant'].nunique()} participants (synthetic)"
+        f"{out}: {len(table)} observations of {table['participant'].nunique()} participants (synthetic){extra}"
     )
 
 
@@ -155,10 +208,30 @@ def validate_cmd(
     data: Path = typer.Argument(..., help="long data table (.csv or .parquet)"),
     study: Path | None = typer.Option(None, help="study TOML: checks factors, levels, measures and scales"),
     plan: Path | None = typer.Option(None, help="plan CSV: checks participants and each trial's levels"),
+    complete: bool = typer.Option(
+        False, "--complete", help="also refuse missing observations (an empty value, or no row for a measure)"
+    ),
 ) -> None:
-    """Check a data table; lists every problem with its row and column and exits with code 2 if there is any."""
-    table, _ = _load_inputs(data, study, plan)
+    """Check a data table; lists every problem with its row and column and exits with code 2 if there is any.
+    Missing observations are not problems unless --complete: they are counted, per measure, and each analysis
+    says how it treats them (docs/qoe.md)."""
+    from teleview.qoe.data import missing_observations
+
+    table, st, pl = _load_inputs(data, study, plan, complete=complete, with_plan=True)
     typer.echo(f"{data}: OK, {len(table)} rows, {table['participant'].nunique()} participants")
+    if "censored" in table.columns and table["censored"].any():
+        c = table[table["censored"]]
+        per = ", ".join(f"{m} {n}" for m, n in c.groupby("measure").size().items())
+        typer.echo(f"  target not reached (censored at the attempt's time): {per}")
+    miss = missing_observations(table, st, pl)
+    if miss.empty:
+        typer.echo("  no missing observations")
+    else:
+        per = miss.groupby(["measure", "reason"]).size()
+        typer.echo(
+            f"  {len(miss)} missing observations ({'per planned trial' if pl is not None else 'per condition'}): "
+            + ", ".join(f"{m} {n} ({r})" for (m, r), n in per.items())
+        )
 
 
 @qoe_app.command("analyse")
@@ -170,11 +243,11 @@ def analyse_cmd(
     ci: str = typer.Option("t", help="confidence interval method: t or bootstrap"),
     force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
-    """Print MOS per condition and the repeated-measures ANOVA for each measure (and the SSQ comparison)."""
+    """Print per measure MOS per condition with its CI and, for ratings, the P.913 subject model's quality (MOS
+    corrected for each participant's bias and inconsistency) with its CI; the repeated-measures ANOVA; what is
+    missing and how each analysis treats it; for task times that did not reach the target, the Kaplan-Meier
+    median; and the SSQ comparison."""
     import json
-
-    from rich.console import Console
-    from rich.table import Table
 
     from teleview.files import check_output, write_text
     from teleview.qoe.analysis import analyse, to_jsonable
@@ -184,37 +257,84 @@ def analyse_cmd(
         check_output(json_out, force=force, inputs=[data, study, plan], option="--json")
     table, st = _load_inputs(data, study, plan)
     a = analyse(table, st, ci_method=ci)
-    con = Console()
+    con = _console()
+    ci_head = f"{a.confidence:.0%} CI"
     for m in a.measures:
-        t = Table(title=f"{m.measure}: MOS ({a.confidence:.0%} CI), n = {m.n_participants}")
-        for c in [*a.factors, "MOS", "CI"]:
-            t.add_column(c)
-        for r in m.mos.itertuples(index=False):
+        sm = m.subject_quality
+        cols = [*a.factors, "MOS", ci_head, "n"] + (["P.913 ψ", f"ψ {ci_head}"] if sm is not None else [])
+        rows = []
+        for k, r in enumerate(m.mos.itertuples(index=False)):
             d = r._asdict()
-            t.add_row(
-                *[str(d[f]) for f in a.factors], f"{d['mos']:.3f}", f"[{d['ci_low']:.3f}, {d['ci_high']:.3f}]"
+            cells = [str(d[f]) for f in a.factors]
+            cells += [f"{d['mos']:.3f}", f"{d['ci_low']:.2f}–{d['ci_high']:.2f}", str(d["n"])]
+            if sm is not None:
+                q = sm.iloc[k]
+                cells += [f"{q['quality']:.3f}", f"{q['ci_low']:.2f}–{q['ci_high']:.2f}"]
+            rows.append(cells)
+        con.print(_table(f"{m.measure}: MOS, n = {m.n_participants}", cols, rows))
+        if m.subject_model is not None:
+            b = m.subject_bias
+            worst = b.loc[b["bias"].abs().idxmax()]
+            con.print(
+                f"subject model (ITU-T P.913 maximum likelihood, {m.subject_model.votes} votes): bias "
+                f"{b['bias'].min():+.2f} to {b['bias'].max():+.2f} (largest {worst['participant']}), "
+                f"inconsistency {b['inconsistency'].min():.2f} to {b['inconsistency'].max():.2f}; "
+                f"|MOS - ψ| at most {m.subject_model.max_mos_difference:.3f}",
+                highlight=False,
             )
-        con.print(t)
+        elif m.subject_note:
+            con.print(f"[dim]{m.subject_note}[/dim]", highlight=False)
+        if m.censoring is not None:
+            unit = f" ({m.unit})" if m.unit else ""
+            rows = [
+                [
+                    *[str(getattr(r, f)) for f in a.factors],
+                    str(r.attempts),
+                    str(r.not_reached),
+                    f"{r.km_median:.2f}",
+                    f"{r.ci_low:.2f}–{r.ci_high:.2f}",
+                    f"{r.restricted_mean:.2f}",
+                ]
+                for r in m.censoring.itertuples(index=False)
+            ]
+            cols = [*a.factors, "attempts", "missed", "median", ci_head, "mean"]
+            title = f"{m.measure}{unit}: Kaplan-Meier, target missed = censored at the attempt's time"
+            con.print(_table(title, cols, rows))
+            con.print("[dim]mean: restricted to the longest time observed[/dim]", highlight=False)
         if m.anova is not None:
-            at = Table(title=f"{m.measure}: repeated-measures ANOVA")
-            for c in ["source", "F", "df", "p", "eps_GG", "p_GG", "np2", "ng2"]:
-                at.add_column(c)
-            for e in m.anova.effects:
-                at.add_row(
-                    e.source,
+            rows = [
+                [
+                    e.source.replace(" * ", " × "),
                     f"{e.f:.3f}",
                     f"{e.df}, {e.df_error}",
-                    f"{e.p:.4g}",
+                    f"{e.p:.3g}",
                     f"{e.eps_gg:.3f}",
-                    f"{e.p_gg:.4g}",
+                    f"{e.p_gg:.3g}",
                     f"{e.np2:.3f}",
                     f"{e.ng2:.3f}",
-                )
-            con.print(at)
-        if m.anova_note:
-            con.print(f"[dim]{m.anova_note}[/dim]")
+                ]
+                for e in m.anova.effects
+            ]
+            cols = ["source", "F", "df", "p", "ε GG", "p GG", "ηp²", "ηG²"]
+            con.print(_table(f"{m.measure}: repeated-measures ANOVA, n = {m.anova.n_subjects}", cols, rows))
+        for note in [*m.notes, *([m.anova_note] if m.anova_note else [])]:
+            con.print(f"[dim]{note}[/dim]", highlight=False)
     if a.ssq is not None:
-        con.print(a.ssq.comparison.to_string(index=False))
+        rows = [
+            [
+                r.subscale,
+                f"{r.phase_b}−{r.phase_a}",
+                f"{r.mean_diff:+.2f}",
+                f"{r.t:.3f}",
+                f"{r.p:.3g}",
+                f"{r.wilcoxon_W:.1f}",
+                f"{r.wilcoxon_p:.3g}",
+                str(r.n),
+            ]
+            for r in a.ssq.comparison.itertuples(index=False)
+        ]
+        cols = ["subscale", "phases", "mean diff", "t", "p", "Wilcoxon W", "p", "n"]
+        con.print(_table("SSQ: phase comparison", cols, rows))
     if json_out is not None:
         write_text(json_out, json.dumps(to_jsonable(a), indent=1))
         con.print(f"wrote {json_out}")

@@ -29,16 +29,21 @@ from scipy import stats
 
 @dataclass(frozen=True)
 class Sphericity:
-    """Mauchly's test of sphericity for one effect (W = 1, p = 1 when the effect has one degree of freedom)."""
+    """Mauchly's test of sphericity for one effect (W = 1, p = 1 when the effect has one degree of freedom).
+
+    With fewer participants than the effect has degrees of freedom plus one (n - 1 < p), the covariance of the
+    contrasts is singular and the test is undefined: W, chi2 and p are NaN and ``note`` says why."""
 
     w: float
     chi2: float
     dof: int
     p: float
+    note: str = ""
 
     @property
-    def holds(self) -> bool:
-        return self.p >= 0.05
+    def holds(self) -> bool | None:
+        """True when the test does not reject sphericity at 5 %, None when the test is undefined."""
+        return None if np.isnan(self.p) else bool(self.p >= 0.05)
 
 
 @dataclass(frozen=True)
@@ -134,12 +139,21 @@ def mauchly(t_scores: np.ndarray, k: int | None = None) -> Sphericity:
     if p < 2:
         return Sphericity(1.0, 0.0, 0, 1.0)
     k = p + 1 if k is None else k
+    dof = p * (p + 1) // 2 - 1
+    if n - 1 < p:
+        return Sphericity(
+            float("nan"),
+            float("nan"),
+            dof,
+            float("nan"),
+            f"Mauchly's test undefined: {n} participants for an effect with {p} degrees of freedom "
+            f"(it needs at least {p + 1} participants); W and p are not reported",
+        )
     s = np.cov(t_scores, rowvar=False)
     tr = np.trace(s)
     sign, logdet = np.linalg.slogdet(s)
     log_w = logdet - p * np.log(tr / p) if sign > 0 else -np.inf
     w = float(np.exp(log_w))
-    dof = p * (p + 1) // 2 - 1
     df_resid = n - 1
     rho = 1.0 - (2 * p * p + p + 2) / (6.0 * p * df_resid)
     chi2 = float(-df_resid * rho * log_w)

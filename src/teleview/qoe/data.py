@@ -10,7 +10,15 @@ One row per observation::
   trials); ``phase``: "training" or "test" for trials, an SSQ phase name ("pre", "post") for SSQ answers;
 - one column per factor, holding the level of that trial (empty on SSQ rows);
 - ``measure``: a measure name from the study, or ``ssq.<item key>`` for an SSQ answer (0..3);
-- ``value``: a number; ``time_ns``: optional integer capture time of the observation (ns).
+- ``value``: a number, or empty for a missing vote (a question left unanswered);
+- ``time_ns``: optional integer capture time of the observation (ns);
+- ``censored``: optional, 1 on a task metric whose event did not happen within the attempt: the value is then the
+  time the attempt ran (a lower bound: "target not reached within 120 s" is ``value`` 120, ``censored`` 1);
+  empty or 0 for an observed value.
+
+Missing observations are allowed: an empty value, or no row for a measure in a trial. They are no fault of the
+table; :func:`missing_observations` lists them and each analysis says how it treats them (docs/qoe.md). With
+``complete=True`` :func:`validate` refuses them as before.
 
 Validation gathers every fault and raises one QoEDataError whose issues each name the row and column
 (rows count data rows from 1; in a CSV file row r is line r + 1).
@@ -29,7 +37,7 @@ from teleview.qoe.plan import Study
 from teleview.qoe.questionnaires import SSQ_KEYS, SSQ_MEASURE_PREFIX
 
 REQUIRED_COLUMNS = ("participant", "trial", "phase", "measure", "value")
-OPTIONAL_COLUMNS = ("time_ns",)
+OPTIONAL_COLUMNS = ("time_ns", "censored")
 TRIAL_PHASES = ("training", "test")
 ROW = "_row"  # internal column: 1-based data row number in the source file
 
@@ -102,10 +110,10 @@ def read_table(path: str | Path) -> pd.DataFrame:
 
 
 def load_table(
-    path: str | Path, study: Study | None = None, plan: pd.DataFrame | None = None
+    path: str | Path, study: Study | None = None, plan: pd.DataFrame | None = None, complete: bool = False
 ) -> pd.DataFrame:
     """Read and validate a study data file; raises QoEDataError listing every fault."""
-    return validate(read_table(path), study=study, plan=plan, source=str(path))
+    return validate(read_table(path), study=study, plan=plan, source=str(path), complete=complete)
 
 
 def write_table(table: pd.DataFrame, path: str | Path) -> Path:
@@ -148,13 +156,17 @@ def validate(
     study: Study | None = None,
     plan: pd.DataFrame | None = None,
     source: str = "<table>",
+    complete: bool = False,
 ) -> pd.DataFrame:
-    """Check a long table and return it typed (value float, trial Int64, factors categorical in level order).
+    """Check a long table and return it typed (value float, NaN for a missing vote; trial Int64; factors
+    categorical in level order; ``censored`` bool when the table has that column).
 
-    Faults (each a DataIssue naming row and column): missing column; value or trial not a number; unknown
-    participant (not in ``plan``); factor level not in the study, or not the plan's level for that trial;
-    unknown measure; value off the measure's scale or range; duplicate (participant, phase, trial, measure);
-    missing cell (a participant without an observation of a measure in some condition); incomplete SSQ.
+    Faults (each a DataIssue naming row and column): missing column; value (other than empty on a trial row),
+    trial or censored not a number; unknown participant (not in ``plan``); factor level not in the study, or not
+    the plan's level for that trial; unknown measure; value off the measure's scale or range; censored on a rating
+    or on an empty value; duplicate (participant, phase, trial, measure); incomplete SSQ. With ``complete``, also a
+    missing vote (an empty value) and a missing cell (a participant without an observation of a measure in some
+    condition).
     """
     issues: list[DataIssue] = []
     df = table.copy()
@@ -181,9 +193,41 @@ def validate(
 
     value = pd.to_numeric(df["value"], errors="coerce").to_numpy(dtype=float)
     raw_value = df["value"].to_numpy()
+    blank_value = np.array([_blank(v) for v in raw_value], dtype=bool)
     for i in np.flatnonzero(~np.isfinite(value)):
-        what = "empty" if _blank(raw_value[i]) else f"{raw_value[i]!r} is not a number"
+        if blank_value[i] and not complete and not is_ssq[i]:
+            continue  # a missing vote: allowed, counted by missing_observations
+        what = "empty" if blank_value[i] else f"{raw_value[i]!r} is not a number"
         issues.append(DataIssue("type", f"value {what}", int(rows[i]), "value", _s(part.iloc[i])))
+    censored = None
+    if "censored" in df.columns:
+        raw_c = df["censored"].astype("string").str.strip().fillna("")
+        censored = raw_c.isin(["1", "1.0", "true", "True"]).to_numpy(dtype=bool)
+        bad_c = ~raw_c.isin(["", "0", "0.0", "1", "1.0", "true", "True", "false", "False"]).to_numpy(
+            dtype=bool
+        )
+        for i in np.flatnonzero(bad_c):
+            issues.append(
+                DataIssue(
+                    "type",
+                    f"censored {raw_c.iloc[i]!r}: expected 1 (the event did not happen within the attempt), "
+                    "0 or empty",
+                    int(rows[i]),
+                    "censored",
+                    _s(part.iloc[i]),
+                )
+            )
+        for i in np.flatnonzero(censored & (is_ssq | blank_value)):
+            what = "an SSQ answer" if is_ssq[i] else "an empty value"
+            issues.append(
+                DataIssue(
+                    "censored",
+                    f"censored on {what}: a censored row holds the time the attempt ran",
+                    int(rows[i]),
+                    "censored",
+                    _s(part.iloc[i]),
+                )
+            )
     trial = pd.to_numeric(df["trial"], errors="coerce")
     raw_trial = df["trial"].to_numpy()
     tv = trial.to_numpy(dtype=float)
@@ -368,6 +412,18 @@ def validate(
                     _s(part.iloc[i]),
                 )
             )
+        if censored is not None:
+            ratings = [n for n, m in by_name.items() if m.kind != "task"]
+            for i in np.flatnonzero(censored & np.isin(meas_arr, ratings)):
+                issues.append(
+                    DataIssue(
+                        "censored",
+                        f'censored on rating {meas_arr[i]!r}: only task metrics (kind = "task") can be censored',
+                        int(rows[i]),
+                        "censored",
+                        _s(part.iloc[i]),
+                    )
+                )
         for name, m in by_name.items():
             sel = np.flatnonzero(~is_ssq & (meas_arr == name) & np.isfinite(value))
             for i in sel[[not m.accepts(v) for v in value[sel]]] if sel.size else []:
@@ -405,7 +461,7 @@ def validate(
 
     # missing cells (test trials: every participant x measure x condition observed at least once)
     test = (~is_ssq) & (phase == "test").to_numpy()
-    if factors and test.any():
+    if complete and factors and test.any():
         conds = list(pd.MultiIndex.from_product([level_order[f] for f in factors]))
         expected_measures = (
             [m.name for m in study.measures] if study is not None else list(pd.unique(measure[test].dropna()))
@@ -464,6 +520,8 @@ def validate(
     out["value"] = value
     if "time_ns" in df.columns:
         out["time_ns"] = time_ns.array
+    if censored is not None:
+        out["censored"] = censored
     out[ROW] = rows
     return out
 
@@ -480,3 +538,84 @@ def trial_rows(table: pd.DataFrame, phases: Sequence[str] = ("test",)) -> pd.Dat
 
 def ssq_rows(table: pd.DataFrame) -> pd.DataFrame:
     return table[table["measure"].astype(str).str.startswith(SSQ_MEASURE_PREFIX)]
+
+
+def missing_observations(
+    table: pd.DataFrame, study: Study | None = None, plan: pd.DataFrame | None = None
+) -> pd.DataFrame:
+    """The observations a validated table lacks in its test trials: one row per (participant, measure, trial or
+    condition) with ``reason`` "empty value" (the row is there, its value empty) or "no row".
+
+    With a ``plan`` every planned test trial of each participant in the table is expected to hold every measure;
+    without one, every participant is expected to have each measure at least once in every condition.
+    Participants of the plan who are not in the table at all are not counted (they took no part).
+    """
+    factors = factor_columns(table, study)
+    trials = trial_rows(table)
+    measures = [m.name for m in study.measures] if study is not None else list(pd.unique(trials["measure"]))
+    cols = ["participant", "trial", *factors, "measure", "reason"]
+    out = []
+    empty = trials[trials["value"].isna()]
+    for r in empty.itertuples(index=False):
+        d = r._asdict()
+        out.append(
+            {
+                "participant": d["participant"],
+                "trial": d["trial"],
+                **{f: str(d[f]) for f in factors},
+                "measure": d["measure"],
+                "reason": "empty value",
+            }
+        )
+    present = set(zip(trials["participant"], trials["measure"], strict=True))
+    people = [p for p in pd.unique(table["participant"])]
+    if plan is not None:
+        pl = plan[plan["phase"].astype(str) == "test"] if "phase" in plan.columns else plan
+        pl = pl[pl["participant"].astype(str).isin(people)]
+        have = set(
+            zip(
+                trials["participant"],
+                trials["trial"].astype("Int64").astype(float),
+                trials["measure"],
+                strict=True,
+            )
+        )
+        for r in pl.itertuples(index=False):
+            d = r._asdict()
+            for m in measures:
+                if (str(d["participant"]), float(d["trial"]), m) not in have:
+                    out.append(
+                        {
+                            "participant": str(d["participant"]),
+                            "trial": int(d["trial"]),
+                            **{f: str(d[f]) for f in factors},
+                            "measure": m,
+                            "reason": "no row",
+                        }
+                    )
+    elif factors:
+        levels = [
+            [str(x) for x in table[f].cat.categories]
+            if isinstance(table[f].dtype, pd.CategoricalDtype)
+            else [str(x) for x in pd.unique(trials[f])]
+            for f in factors
+        ]
+        t = trials[trials["phase"] == "test"]
+        have = set(zip(t["participant"], t["measure"], *[t[f].astype(str) for f in factors], strict=True))
+        for p in people:
+            if not any((p, m) in present for m in measures):
+                continue  # SSQ only
+            for m in measures:
+                for c in pd.MultiIndex.from_product(levels):
+                    c = c if isinstance(c, tuple) else (c,)
+                    if (p, m, *c) not in have:
+                        out.append(
+                            {
+                                "participant": p,
+                                "trial": pd.NA,
+                                **dict(zip(factors, c, strict=True)),
+                                "measure": m,
+                                "reason": "no row",
+                            }
+                        )
+    return pd.DataFrame(out, columns=cols)

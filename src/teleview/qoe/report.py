@@ -295,7 +295,13 @@ def _write(a: StudyAnalysis, out: Path, title: str | None, pdf) -> dict[str, Pat
         + "; ".join(f"{f} ({', '.join(a.levels[f])})" for f in a.factors)
         + f". MOS with {conf:.0%} t-based confidence intervals over participants' cell means; test trials "
         "only. Paired t-tests Holm-corrected within each family; repeated-measures ANOVA with Mauchly's test, "
-        "Greenhouse-Geisser and Huynh-Feldt corrections; np2 partial and ng2 generalised eta squared."
+        "Greenhouse-Geisser and Huynh-Feldt corrections; np2 partial and ng2 generalised eta squared. Beside "
+        "MOS, ratings get the ITU-T P.913 subject model (maximum likelihood: each participant's bias and "
+        "inconsistency, each condition's quality psi with its confidence interval). Missing observations: MOS "
+        "per condition over the participants with a value there; ANOVA and paired t-tests over the participants "
+        "with every condition; the subject model over every vote given. A task time whose target was not "
+        "reached is censored at the attempt's time: the Kaplan-Meier table treats it so, MOS and ANOVA take "
+        "that time (a lower bound)."
     )
     h.append(f"<p>{html.escape(summary)}</p>")
     md += [summary, ""]
@@ -329,6 +335,23 @@ def _write(a: StudyAnalysis, out: Path, title: str | None, pdf) -> dict[str, Pat
             blocks.append(("Repeated-measures ANOVA", _anova_view(m)))
         if not m.pairwise.empty:
             blocks.append(("Paired t-tests (Holm)", _pairwise_view(m)))
+        if m.subject_quality is not None:
+            blocks.append(
+                (
+                    f"Subject model (ITU-T P.913 maximum likelihood): quality psi per condition "
+                    f"({conf:.0%} CI), |MOS - psi| at most {m.subject_model.max_mos_difference:.3f}",
+                    m.subject_quality,
+                )
+            )
+            blocks.append(("Subject model: bias and inconsistency per participant", m.subject_bias))
+        if m.censoring is not None:
+            blocks.append(
+                (
+                    "Kaplan-Meier time per condition (target not reached = censored at the attempt's time; "
+                    "mean restricted to the longest time)",
+                    m.censoring,
+                )
+            )
         if m.screening is not None:
             blocks.append(
                 ("Subject screening (ITU-T P.913 style: reject if r1 < 0.75 and r2 < 0.8)", m.screening)
@@ -344,9 +367,13 @@ def _write(a: StudyAnalysis, out: Path, title: str | None, pdf) -> dict[str, Pat
             )
             h.append(f"<p class='note'>{html.escape(txt)}</p>")
             md += [f"_{txt}_", ""]
-        if m.anova_note:
-            h.append(f"<p class='note'>{html.escape(m.anova_note)}</p>")
-            md += [f"_{m.anova_note}_", ""]
+        for note in [
+            *m.notes,
+            *([m.anova_note] if m.anova_note else []),
+            *([m.subject_note] if m.subject_note else []),
+        ]:
+            h.append(f"<p class='note'>{html.escape(note)}</p>")
+            md += [f"_{note}_", ""]
         h.append("</section>")
     if a.ssq is not None:
         png = out / "ssq.png"

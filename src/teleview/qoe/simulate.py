@@ -5,6 +5,12 @@ participant, as in a real within-subject study) and rating noise, rounded and cl
 metrics are lognormal around a condition median. The default effects mimic the thesis's findings: the second
 level of the first factor (the ground viewpoint) costs ``first_factor_drop`` scale units, and every level of the
 second factor other than the first (the augmentations) recovers ``recovery`` of that loss.
+
+Real studies are not complete, and the simulation can say so: a share ``failed_attempts`` of the attempts end at
+the attempt limit without reaching the target (count metrics 0; the time metrics named in ``censored_measures``
+recorded at ``attempt_limit_s`` with ``censored`` = 1; the other task metrics, undefined without a touch, not
+written), and a share ``missing_votes`` of the rating answers are missing (half of them an empty value, half no
+row at all).
 """
 
 from __future__ import annotations
@@ -28,6 +34,18 @@ class SimulationSettings:
     seed: int = 0
     start_ns: int = 1_700_000_000_000_000_000
     trial_duration_ns: int = 90_000_000_000
+    failed_attempts: float = 0.0  # share of attempts that end at the limit without reaching the target
+    missing_votes: float = 0.0  # share of rating answers missing
+    attempt_limit_s: float = 120.0
+    censored_measures: tuple[str, ...] = ("time_to_target_s",)
+
+    def __post_init__(self):
+        for name in ("failed_attempts", "missing_votes"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be a share from 0 to 1, got {v}")
+        if not self.attempt_limit_s > 0:
+            raise ValueError(f"attempt_limit_s must be > 0 seconds, got {self.attempt_limit_s}")
 
 
 def _condition_effect(study: Study, levels: dict[str, str], s: SimulationSettings) -> float:
@@ -50,18 +68,32 @@ def simulate(study: Study, plan: pd.DataFrame, settings: SimulationSettings | No
     offset = {p: rng.normal(0, s.participant_sd) for p in participants}
     skill = {p: rng.normal(0, 0.2) for p in participants}
     rows = []
+    any_censored = False
     for rec in plan.itertuples(index=False):
         d = rec._asdict()
         levels = {n: d[n] for n in names}
         eff = _condition_effect(study, levels, s)
+        failed = s.failed_attempts > 0 and rng.random() < s.failed_attempts
         t_ns = (
             s.start_ns + participants.index(d["participant"]) * 10**13 + int(d["trial"]) * s.trial_duration_ns
         )
         for m in study.measures:
+            censored = False
             if m.kind == "rating":
                 sc = m.scale
                 latent = s.base_rating + eff + offset[d["participant"]] + rng.normal(0, s.noise_sd)
                 v = float(np.clip(np.rint(latent), sc.low, sc.high))
+                if s.missing_votes > 0 and rng.random() < s.missing_votes:
+                    if rng.random() < 0.5:
+                        continue  # no row
+                    v = float("nan")  # an empty value
+            elif failed:
+                if m.unit == "count":
+                    v = 0.0
+                elif m.name in s.censored_measures:
+                    v, censored = float(s.attempt_limit_s), True
+                else:
+                    continue  # undefined without a touch: not written
             else:
                 hib = m.higher_is_better
                 factor = np.exp(
@@ -75,6 +107,9 @@ def simulate(study: Study, plan: pd.DataFrame, settings: SimulationSettings | No
                     v = max(v, m.min)
                 if m.max is not None:
                     v = min(v, m.max)
+                if m.name in s.censored_measures and v >= s.attempt_limit_s:
+                    v, censored = float(s.attempt_limit_s), True
+            any_censored |= censored
             rows.append(
                 {
                     "participant": d["participant"],
@@ -84,6 +119,7 @@ def simulate(study: Study, plan: pd.DataFrame, settings: SimulationSettings | No
                     "measure": m.name,
                     "value": v,
                     "time_ns": t_ns,
+                    "censored": int(censored),
                 }
             )
     for p in participants:
@@ -100,9 +136,13 @@ def simulate(study: Study, plan: pd.DataFrame, settings: SimulationSettings | No
                         "measure": SSQ_MEASURE_PREFIX + item,
                         "value": v,
                         "time_ns": pd.NA,
+                        "censored": 0,
                     }
                 )
-    out = pd.DataFrame(rows, columns=["participant", "trial", "phase", *names, "measure", "value", "time_ns"])
+    cols = ["participant", "trial", "phase", *names, "measure", "value", "time_ns"]
+    out = pd.DataFrame(rows, columns=[*cols, "censored"])
+    if not any_censored:
+        out = out[cols]
     out["trial"] = out["trial"].astype("Int64")
     out["time_ns"] = out["time_ns"].astype("Int64")
     return out
