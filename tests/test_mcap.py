@@ -440,7 +440,7 @@ def test_realtime_replay_is_paced_by_capture_time(recording):
 
 
 def test_writer_rejects_bad_options_and_negative_times(tmp_path):
-    with pytest.raises(McapError, match="image_format must be 'jpeg' or 'png'"):
+    with pytest.raises(McapError, match="image_format must be 'jpeg', 'png' or 'h264'"):
         McapWriter(tmp_path / "x.mcap", tiny_rig(), image_format="bmp")
     with McapWriter(tmp_path / "y.mcap", tiny_rig()) as w:
         with pytest.raises(McapError, match=r"Frame 0 of 'cam' has capture time -5 ns"):

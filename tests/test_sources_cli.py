@@ -237,7 +237,9 @@ def test_record_bad_source_and_options_exit_2(tmp_path):
     res = run(app, ["record", SIM, "--out", str(tmp_path / "x.mcap"), "--frames", "2", "--duration", "1"])
     assert res.exit_code == 2 and "not both" in res.stderr
     res = run(app, ["record", SIM, "--out", str(tmp_path / "x.mcap"), "--image-format", "bmp"])
-    assert res.exit_code == 2 and "--image-format must be jpeg or png" in res.stderr
+    assert res.exit_code == 2 and "--image-format must be jpeg, png or h264" in res.stderr
+    res = run(app, ["record", SIM, "--out", str(tmp_path / "x.mcap"), "--video", "bmp"])
+    assert res.exit_code == 2 and "--video must be jpeg, png or h264" in res.stderr
     res = run(app, ["info", "gst:nosuchsrc"])
     assert res.exit_code == 2 and "could not be built" in res.stderr
     res = run(app, ["info", "sim:sed=1"])

@@ -42,6 +42,7 @@ USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("teleview.rig.model", "RigError"),
     ("teleview.sensors.types", "SensorDataError"),
     ("teleview.sensors.mcap_io", "McapError"),
+    ("teleview.sensors.ros2_bag", "Ros2BagError"),
     ("teleview.sim.config", "SimConfigError"),
     ("teleview.sources", "SourceSpecError"),
     ("teleview.sources.rerun_log", "RerunViewerError"),
@@ -113,11 +114,11 @@ def spec_inputs(spec: str | None) -> list[str]:
     if not spec:
         return []
     kind, _, rest = spec.strip().partition(":")
-    if kind.lower() == "mcap":
+    if kind.lower() in ("mcap", "ros2"):
         return [rest]
     if kind.lower() == "kitti":
         return [part for part in rest.split(",calib=") if part]
-    if spec.strip().lower().endswith(".mcap"):
+    if spec.strip().lower().endswith((".mcap", ".db3")):
         return [spec.strip()]
     return []
 

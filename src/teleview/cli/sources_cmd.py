@@ -6,6 +6,7 @@ SOURCE is a spec string (teleview.sources.open_source):
                               cameras, lidar, beams, columns, lidar_hz, boom)
   kitti:PATH                  a KITTI object root or raw drive folder (raw: kitti:DRIVE,calib=DIR)
   rec.mcap | mcap:PATH        a teleview MCAP recording
+  ros2:PATH | bag.db3         a ROS 2 bag (its folder, or one .db3 or .mcap file)
   gst:<description>           a live GStreamer camera (gst:videotestsrc pattern=ball, gst:v4l2src device=/dev/video0)
 """
 
@@ -20,9 +21,13 @@ import typer
 
 from teleview.cli.errors import FORCE_HELP, fail, spec_inputs, warn
 
-SOURCE_HELP = "What to read: sim[:key=value,...], kitti:PATH, PATH.mcap (or mcap:PATH), gst:<GStreamer source description>."
+SOURCE_HELP = (
+    "What to read: sim[:key=value,...], kitti:PATH, PATH.mcap (or mcap:PATH), ros2:BAG (a ROS 2 bag folder, "
+    ".db3 or .mcap), gst:<GStreamer source description>."
+)
 RIG_HELP = (
-    "Rig file (rig.toml, KITTI or OpenCV calibration) replacing the source's rig (mcap and gst sources)."
+    "Rig file (rig.toml, KITTI, OpenCV, ROS camera_info or Kalibr camchain) replacing the source's rig "
+    "(mcap, ros2 and gst sources)."
 )
 
 
@@ -103,6 +108,21 @@ def _warm_up_encoders() -> None:
     mcap_io._pb()
 
 
+def _checked_h264_encoder(factory):
+    """``factory`` after one test frame, so a machine without GStreamer's x264 fails before the recording starts."""
+    import numpy as np
+
+    from teleview.transport.gst import TransportError
+
+    try:
+        enc = factory(64, 64, 25.0)
+        enc.encode(np.zeros((64, 64, 3), np.uint8), 0)
+        enc.close()
+    except (TransportError, ImportError, ValueError) as exc:
+        fail(f"--video h264: the H.264 encoder does not start here: {exc}")
+    return factory
+
+
 def record_cmd(
     source: str = typer.Argument(..., metavar="SOURCE", help=SOURCE_HELP),
     out: Path = typer.Option(..., "--out", "-o", help="The MCAP file to write."),
@@ -113,15 +133,31 @@ def record_cmd(
         None, "--frames", "-n", min=1, help="Stop after N samples (frames and scans together)."
     ),
     rig: Path = typer.Option(None, "--rig", help=RIG_HELP),
-    image_format: str = typer.Option("jpeg", "--image-format", help="jpeg (lossy, small) or png (lossless)."),
+    video: str = typer.Option(
+        None,
+        "--video",
+        help="How images are stored: jpeg (one JPEG per frame, the default), png (lossless) or h264 (one "
+        "H.264 stream per camera, Foxglove CompressedVideo: about 25 times smaller than jpeg at the same quality "
+        "on the simulated cameras; needs GStreamer's x264 encoder to record and its H.264 decoder to replay).",
+    ),
+    image_format: str = typer.Option(None, "--image-format", hidden=True, help="The former name of --video."),
     jpeg_quality: int = typer.Option(90, "--jpeg-quality", min=1, max=100, help="JPEG quality."),
+    h264_quantizer: int = typer.Option(
+        None,
+        "--h264-quality",
+        min=0,
+        max=50,
+        help="h264: x264's constant quality, 0 (lossless) to 50, lower is better and larger (default 23: the "
+        "PSNR of JPEG quality 90).",
+    ),
     realtime: bool = typer.Option(False, "--realtime", help="Pace sim and mcap sources to the wall clock."),
     camera: str = typer.Option(None, "--camera", help="gst: the camera's name in the rig."),
     force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Record SOURCE to an MCAP file (Foxglove schemas; opens in Foxglove and Rerun).
 
-    Images are stored compressed, scans as point clouds with per-point time, intensity, beam and column, and the
+    Images are stored compressed (a JPEG per frame, or with --video h264 one H.264 stream per camera), scans
+    as point clouds with per-point time, intensity, beam and column, and the
     rig as rig.toml inside the file. Every sample is flushed as it is written: a recording cut off by a crash
     replays up to its last complete sample. Ctrl-C stops and closes the file properly. An existing file is
     replaced only with --force, and only once the new recording is complete.
@@ -131,8 +167,20 @@ def record_cmd(
 
     from teleview.sensors.mcap_io import McapError, record
 
-    if image_format not in ("jpeg", "png"):
-        fail(f"--image-format must be jpeg or png, got {image_format!r}")
+    if video is not None and image_format is not None and video != image_format:
+        fail(f"give --video only (--image-format {image_format} is its former name)")
+    option = "--video" if video is not None else "--image-format"
+    image_format = video or image_format or "jpeg"
+    if image_format not in ("jpeg", "png", "h264"):
+        fail(f"{option} must be jpeg, png or h264, got {image_format!r}")
+    if h264_quantizer is not None and image_format != "h264":
+        fail("--h264-quality applies to --video h264 only")
+    codec = {}
+    if image_format == "h264":
+        from teleview.sources.video import DEFAULT_QUANTIZER, h264_encoder
+
+        quantizer = DEFAULT_QUANTIZER if h264_quantizer is None else h264_quantizer
+        codec["video_encoder"] = _checked_h264_encoder(h264_encoder(quantizer))
     if duration_s is not None and frames is not None:
         fail("give --duration or --frames, not both")
     from teleview.files import check_output
@@ -171,6 +219,7 @@ def record_cmd(
                 should_stop=stop,
                 image_format=image_format,
                 jpeg_quality=jpeg_quality,
+                **codec,
             )
         except (McapError, OSError) as exc:
             fail(str(exc))

@@ -6,6 +6,9 @@ The file (docs/recording.md) uses Foxglove's protobuf schemas, so Foxglove, Reru
 topic                        schema                              content
 ===========================  ==================================  ================================================
 ``/<camera>/image``          ``foxglove.CompressedImage``        JPEG (default) or PNG, ``frame_id`` = camera
+``/<camera>/video``          ``foxglove.CompressedVideo``        H.264 instead of the images (``image_format="h264"``):
+                                                                 Annex B, one frame per message, no B-frames,
+                                                                 SPS and PPS before every key frame
 ``/<camera>/calibration``    ``foxglove.CameraCalibration``      K, D, P at the camera's first frame
 ``/<lidar>/points``          ``foxglove.PointCloud``             x, y, z, intensity (float32), time_offset_ns
                                                                  (float64, exact integer ns after the scan's
@@ -54,7 +57,9 @@ __all__ = [
     "RecordStats",
     "record",
     "image_topic",
+    "video_topic",
     "points_topic",
+    "IMAGE_FORMATS",
     "calibration_topic",
     "TF_TOPIC",
     "RIG_ATTACHMENT",
@@ -90,6 +95,14 @@ def image_topic(camera: str) -> str:
     return f"/{camera}/image"
 
 
+def video_topic(camera: str) -> str:
+    return f"/{camera}/video"
+
+
+#: how a recording stores camera images: one JPEG or PNG per frame, or an H.264 stream per camera
+IMAGE_FORMATS = ("jpeg", "png", "h264")
+
+
 def calibration_topic(camera: str) -> str:
     return f"/{camera}/calibration"
 
@@ -102,12 +115,14 @@ def points_topic(lidar: str) -> str:
 def _pb():
     from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
     from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
     from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 
     return {
         "foxglove.CompressedImage": CompressedImage,
+        "foxglove.CompressedVideo": CompressedVideo,
         "foxglove.CameraCalibration": CameraCalibration,
         "foxglove.PointCloud": PointCloud,
         "foxglove.FrameTransforms": FrameTransforms,
@@ -242,7 +257,11 @@ class RecordStats:
 class McapWriter:
     """Writes frames and scans of ``rig`` to ``path`` (see the module doc for the layout).
 
-    ``image_format`` is ``"jpeg"`` (``jpeg_quality`` 0-100) or ``"png"`` (lossless); ``compression`` of the
+    ``image_format`` is ``"jpeg"`` (``jpeg_quality`` 0-100), ``"png"`` (lossless) or ``"h264"``: one H.264 stream
+    per camera, made by ``video_encoder(width, height, fps)`` (an object whose ``encode(image, capture_ns)`` returns
+    access units with ``data`` and ``capture_ns``, and ``close()``; :mod:`teleview.sources.video` builds one on the
+    GStreamer encoder). An image with an odd width or height is encoded with its last column or row repeated (H.264
+    needs even sizes); replay crops it back to the rig's size. ``compression`` of the
     chunks that hold scans and small records (images are stored as they are encoded) is ``"zstd"``, ``"lz4"`` or ``""``. ``fsync=True`` also forces each sample to the disk (power
     loss), not only to the OS (a process crash). Use as a context manager or call :meth:`close`.
     """
@@ -257,17 +276,25 @@ class McapWriter:
         compression: str = "zstd",
         fsync: bool = False,
         metadata: dict[str, str] | None = None,
+        video_encoder: Callable | None = None,
     ) -> None:
         from teleview.rig.toml_io import rig_to_toml
 
-        if image_format not in ("jpeg", "png"):
-            raise McapError(f"{path}: image_format must be 'jpeg' or 'png', got {image_format!r}")
+        if image_format not in IMAGE_FORMATS:
+            raise McapError(f"{path}: image_format must be 'jpeg', 'png' or 'h264', got {image_format!r}")
+        if image_format == "h264" and video_encoder is None:
+            raise McapError(
+                f"{path}: image_format 'h264' needs a video_encoder (teleview.sources.video.h264_encoder)"
+            )
         if compression not in ("zstd", "lz4", ""):
             raise McapError(f"{path}: compression must be 'zstd', 'lz4' or '', got {compression!r}")
         self.path = Path(path)
         self.rig = rig
         self.image_format = image_format
         self.jpeg_quality = int(jpeg_quality)
+        self._video_encoder = video_encoder
+        self._encoders: dict[str, tuple[tuple[int, int], object]] = {}  # camera -> (padded size, encoder)
+        self._video_seqs: dict[str, list[int]] = {}
         self.compression = compression
         self.fsync = fsync
         self.stats = RecordStats(self.path)
@@ -334,7 +361,10 @@ class McapWriter:
         )
         # every channel the rig implies, up front and outside chunks, so any later chunk decodes on its own
         for cam in rig.cameras:
-            self._channel(image_topic(cam), "foxglove.CompressedImage", cam, "camera")
+            if image_format == "h264":
+                self._channel(video_topic(cam), "foxglove.CompressedVideo", cam, "camera")
+            else:
+                self._channel(image_topic(cam), "foxglove.CompressedImage", cam, "camera")
             self._channel(calibration_topic(cam), "foxglove.CameraCalibration", cam, "calibration")
         for lid in rig.lidars:
             self._channel(points_topic(lid), "foxglove.PointCloud", lid, "lidar")
@@ -479,6 +509,49 @@ class McapWriter:
             raise McapError(f"{self.path}: could not encode frame {frame.seq} of camera {frame.camera!r}")
         return buf.tobytes()
 
+    def _write_video(self, frame: Frame) -> None:
+        """Encode one frame into its camera's H.264 stream and write the access units that come out."""
+        img = frame.image
+        h, w = img.shape[:2]
+        if h % 2 or w % 2:  # H.264 codes 4:2:0 in even sizes: repeat the last row/column
+            img = np.pad(img, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+        size = (img.shape[1], img.shape[0])
+        have = self._encoders.get(frame.camera)
+        if have is None or have[0] != size:
+            if have is not None:  # a new size: a new stream, starting with a key frame and its parameter sets
+                self._flush_video(frame.camera, have[1], close=True)
+            spec = self.rig.cameras.get(frame.camera)
+            fps = spec.rate_hz if spec is not None else 25.0
+            try:
+                encoder = self._video_encoder(size[0], size[1], fps)
+            except Exception as exc:  # noqa: BLE001 - the encoder's own error names what is missing
+                raise McapError(
+                    f"{self.path}: cannot start the H.264 encoder of {frame.camera!r}: {exc}"
+                ) from exc
+            self._encoders[frame.camera] = (size, encoder)
+            have = (size, encoder)
+        self._video_seqs.setdefault(frame.camera, []).append(frame.seq)
+        self._write_units(frame.camera, have[1].encode(np.ascontiguousarray(img), frame.capture_ns))
+
+    def _write_units(self, camera: str, units) -> None:
+        cid = self._channel(video_topic(camera), "foxglove.CompressedVideo", camera, "camera")
+        seqs = self._video_seqs.get(camera, [])
+        for unit in units:
+            t = int(unit.capture_ns)
+            msg = self._pb["foxglove.CompressedVideo"]()
+            _stamp(msg.timestamp, t)
+            msg.frame_id = camera
+            msg.format = "h264"
+            msg.data = bytes(unit.data)
+            self._message(cid, t, seqs.pop(0) if seqs else 0, msg.SerializeToString(), compress=False)
+
+    def _flush_video(self, camera: str, encoder, close: bool) -> None:
+        pull = getattr(encoder, "pull", None)
+        if callable(pull):
+            self._write_units(camera, pull(0.5) if self._video_seqs.get(camera) else [])
+        if close:
+            encoder.close()
+
     def _encode_scan(self, scan: Scan) -> bytes:
         msg = self._pb["foxglove.PointCloud"]()
         _stamp(msg.timestamp, scan.capture_ns)
@@ -514,6 +587,15 @@ class McapWriter:
         if not self._tf_written:
             self._write_transforms(t)
             self._tf_written = True
+        if isinstance(sample, Frame) and self.image_format == "h264":
+            if sample.camera not in self._started_sensors and sample.camera in self.rig.cameras:
+                self._write_calibration(sample.camera, t)
+            self._started_sensors.add(sample.camera)
+            self._write_video(sample)
+            self.stats.samples[sample.sensor] += 1
+            self.stats.first_ns = t if self.stats.first_ns is None else min(self.stats.first_ns, t)
+            self.stats.last_ns = t if self.stats.last_ns is None else max(self.stats.last_ns, t)
+            return
         if isinstance(sample, Frame):
             if sample.camera not in self._started_sensors and sample.camera in self.rig.cameras:
                 self._write_calibration(sample.camera, t)
@@ -543,6 +625,9 @@ class McapWriter:
         if self._closed:
             return self.stats
         self._closed = True
+        for camera, (_size, encoder) in list(self._encoders.items()):
+            self._flush_video(camera, encoder, close=True)
+        self._encoders.clear()
         self._write(_rec(_OP_DATA_END, struct.pack("<I", 0)))
         summary_start = self._f.tell()
         groups: list[tuple[int, bytes]] = []
@@ -746,6 +831,10 @@ class McapSource(Source):
     Samples are delivered through a reorder buffer of ``reorder_window`` messages, so a file written out of time
     order (other writers) still comes out in order; teleview's own files are written in order.
     ``on_damage`` is called with each :class:`Damage` as it is found (for a warning in a live display).
+    ``video_decoder()`` makes a decoder per camera for H.264 recordings (an object whose ``decode(data)`` returns the
+    RGB image of one access unit, or ``None`` before the first key frame; :mod:`teleview.sources.video` builds one on
+    GStreamer, and ``teleview.sources.open_source`` passes it). A decoded image one row or column larger than the
+    rig's camera (the padding of an odd size) is cropped to the rig's size.
     """
 
     def __init__(
@@ -757,10 +846,13 @@ class McapSource(Source):
         speed: float = 1.0,
         reorder_window: int = 64,
         on_damage: Callable[[Damage], None] | None = None,
+        video_decoder: Callable | None = None,
     ) -> None:
         self.path = Path(path)
         if not self.path.is_file():
             raise McapError(f"{self.path}: no such MCAP file")
+        self._video_decoder = video_decoder
+        self._decoders: dict[str, object] = {}
         self.realtime, self.speed = realtime, float(speed)
         self.reorder_window = max(1, int(reorder_window))
         self.on_damage = on_damage
@@ -822,6 +914,17 @@ class McapSource(Source):
                 except RigError:
                     self.recorded_rig = None
         self.rig = rig
+        video = sorted(
+            ch.topic
+            for ch in self._channels.values()
+            if self._schemas.get(ch.schema_id, ("",))[0] == "foxglove.CompressedVideo"
+        )
+        if video and video_decoder is None:
+            self.close()
+            raise McapError(
+                f"{self.path}: its cameras are H.264 video ({', '.join(video)}); open it with "
+                "teleview.sources.open_source (or pass video_decoder=teleview.sources.video.h264_decoder)"
+            )
 
     def rig_mismatch(self) -> list[str]:
         """How the rig in use differs from the rig stored in the recording (empty when they agree or when the
@@ -1079,6 +1182,8 @@ class McapSource(Source):
         try:
             if schema == "foxglove.CompressedImage" and ch.encoding == "protobuf":
                 return self._decode_image(data, sensor, seq, log_time)
+            if schema == "foxglove.CompressedVideo" and ch.encoding == "protobuf":
+                return self._decode_video(data, sensor, seq, log_time, offset, ch.topic)
             if schema == "foxglove.PointCloud" and ch.encoding == "protobuf":
                 return self._decode_scan(data, sensor, seq, log_time)
         except Exception as exc:  # noqa: BLE001 - protobuf, OpenCV and shape errors all mean a bad message
@@ -1099,6 +1204,27 @@ class McapSource(Source):
             raise McapError(f"{msg.format or 'image'} data ({buf.size} bytes) does not decode")
         if rgb_flag is None:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return Frame(img, camera, t, seq)
+
+    def _decode_video(
+        self, data: bytes, camera: str, seq: int, t: int, offset: int, topic: str
+    ) -> Frame | None:
+        msg = self._pb["foxglove.CompressedVideo"]()
+        msg.ParseFromString(data)
+        if msg.format != "h264":
+            raise McapError(f"video format {msg.format!r}; teleview replays 'h264'")
+        decoder = self._decoders.get(camera)
+        if decoder is None:
+            decoder = self._decoders[camera] = self._video_decoder()
+        img = decoder.decode(msg.data)
+        if img is None:  # before the stream's first key frame
+            self._damage(offset, topic, f"message {seq}: H.264 before the first key frame; skipped")
+            return None
+        spec = self.rig.cameras.get(camera)
+        if spec is not None:
+            w, h = spec.model.width, spec.model.height
+            if img.shape[1] - w in (0, 1) and img.shape[0] - h in (0, 1) and img.shape[:2] != (h, w):
+                img = np.ascontiguousarray(img[:h, :w])
         return Frame(img, camera, t, seq)
 
     def _decode_scan(self, data: bytes, lidar: str, seq: int, t: int) -> Scan:
@@ -1167,6 +1293,10 @@ class McapSource(Source):
             time.sleep(due - now)
 
     def close(self) -> None:
+        for decoder in getattr(self, "_decoders", {}).values():
+            decoder.close()
+        if hasattr(self, "_decoders"):
+            self._decoders.clear()
         mm = getattr(self, "_mm", None)
         if mm is not None:
             try:

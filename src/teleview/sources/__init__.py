@@ -7,10 +7,12 @@ Accepted forms (see :data:`SPEC_FORMS`)::
     kitti:PATH                       a KITTI object root (calib/, image_2/, velodyne/) or a raw drive folder
     kitti:DRIVE,calib=DIR            a KITTI raw drive with its calibration folder given explicitly
     rec.mcap   or   mcap:PATH        a teleview MCAP recording (the rig comes from the file)
+    ros2:PATH  or   bag.db3          a ROS 2 bag: its folder, or one .db3 or .mcap file (the rig from camera_info
+                                     and /tf_static)
     gst:<pipeline description>       a live GStreamer camera, e.g. gst:videotestsrc pattern=ball
 
-A rig override (``rig=``, ``--rig rig.toml``) applies to ``mcap`` (replaces the rig stored in the file) and ``gst``
-(the camera's calibration); the simulator and KITTI define their own rigs.
+A rig override (``rig=``, ``--rig rig.toml``) applies to ``mcap`` and ``ros2`` (replaces the rig stored in or built
+from the file) and ``gst`` (the camera's calibration); the simulator and KITTI define their own rigs.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ SPEC_FORMS = (
     "lidar_hz, boom)",
     "kitti:PATH  (a KITTI object root with calib/ image_2/ velodyne/, or a raw drive folder; raw: ,calib=DIR)",
     "PATH.mcap  or  mcap:PATH  (a teleview MCAP recording)",
+    "ros2:PATH  or  PATH.db3  (a ROS 2 bag: its folder, or one .db3 or .mcap file)",
     "gst:<GStreamer source description>  (e.g. gst:videotestsrc pattern=ball, gst:v4l2src device=/dev/video0)",
 )
 
@@ -227,11 +230,22 @@ def open_source(
         if camera is None:
             camera = next(iter(rig.cameras)) if rig is not None and len(rig.cameras) == 1 else "camera"
         return GstCameraSource(rest.strip(), camera_name=camera, rig=rig)
+    if kind_l == "ros2" or spec.lower().endswith(".db3"):
+        path = Path(rest if kind_l == "ros2" else spec).expanduser()
+        if not str(path).strip() or str(path) == ".":
+            raise SourceSpecError(
+                f"ros2: needs a bag, e.g. ros2:/data/run1 (its folder) or ros2:run1.db3; {_accepted()}"
+            )
+        from teleview.sensors.ros2_bag import Ros2BagSource
+
+        return Ros2BagSource(path, rig=rig, realtime=bool(realtime))
     if kind_l == "mcap" or spec.lower().endswith(".mcap"):
         path = Path(rest if kind_l == "mcap" else spec).expanduser()
         if not path.is_file():
             raise SourceSpecError(f"{path}: no such MCAP recording")
         from teleview.sensors.mcap_io import McapSource
 
-        return McapSource(path, rig=rig, realtime=bool(realtime))
+        from .video import h264_decoder
+
+        return McapSource(path, rig=rig, realtime=bool(realtime), video_decoder=h264_decoder)
     raise SourceSpecError(f"unknown source {spec!r}; {_accepted()}")

@@ -34,9 +34,27 @@ class H264Encoder:
     """Encode RGB frames to H.264 one at a time (x264enc tune=zerolatency: one access unit per input frame)."""
 
     def __init__(
-        self, width: int, height: int, fps: float = 25.0, bitrate_kbit_s: int = 4000, key_interval: int = 25
+        self,
+        width: int,
+        height: int,
+        fps: float = 25.0,
+        bitrate_kbit_s: int = 4000,
+        key_interval: int = 25,
+        *,
+        quantizer: int | None = None,
+        speed_preset: str = "ultrafast",
+        profile: str = "constrained-baseline",
     ):
+        """``quantizer`` (0-50, lower is better): constant quality instead of ``bitrate_kbit_s`` (x264's CRF, for
+        recordings); ``speed_preset`` and ``profile`` as x264enc and H.264 name them (no B-frames either way)."""
         Gst = init()
+        if quantizer is not None and not 0 <= int(quantizer) <= 50:
+            raise TransportError(f"H.264 quantizer must be 0 to 50, got {quantizer}")
+        rate = (
+            f"pass=qual quantizer={int(quantizer)}"
+            if quantizer is not None
+            else f"bitrate={int(bitrate_kbit_s)}"
+        )
         self.width, self.height = int(width), int(height)
         if self.width % 2 or self.height % 2:
             raise TransportError(f"H.264 needs even image sizes, got {self.width}x{self.height}")
@@ -53,9 +71,9 @@ class H264Encoder:
         )
         desc = (
             f"appsrc name=src is-live=true format=time do-timestamp=false block=false caps={raw}"
-            f"! x264enc tune=zerolatency speed-preset=ultrafast bitrate={int(bitrate_kbit_s)} "
+            f"! x264enc tune=zerolatency speed-preset={speed_preset} {rate} "
             f"key-int-max={int(key_interval)} bframes=0 threads=1 sliced-threads=false "
-            f"! video/x-h264,profile=constrained-baseline "
+            f"! video/x-h264,profile={profile} "
             f"! h264parse config-interval=-1 ! video/x-h264,stream-format=byte-stream,alignment=au "
             f"! appsink name=sink sync=false emit-signals=false max-buffers=8 drop=false"
         )

@@ -1,0 +1,53 @@
+"""H.264 for recordings: the GStreamer encoder and decoder of :mod:`teleview.transport`, handed to the MCAP writer
+and reader (:mod:`teleview.sensors.mcap_io`), which sit below transport and may not import it.
+
+``h264_encoder(quantizer=...)`` gives the ``video_encoder`` of :class:`~teleview.sensors.mcap_io.McapWriter`,
+``h264_decoder`` the ``video_decoder`` of :class:`~teleview.sensors.mcap_io.McapSource`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+__all__ = ["h264_encoder", "h264_decoder", "DEFAULT_QUANTIZER", "DEFAULT_PRESET", "KEY_INTERVAL_S"]
+
+#: x264's constant-quality setting for recordings (0-50, lower is better): measured in benchmarks/bench_recording.py
+#: to match the PSNR of JPEG quality 90 on the simulated cameras
+DEFAULT_QUANTIZER = 23
+#: x264's speed preset for recordings
+DEFAULT_PRESET = "veryfast"
+#: a key frame at least this often (seconds of video), so a replay can start near any point
+KEY_INTERVAL_S = 2.0
+
+
+def h264_encoder(
+    quantizer: int = DEFAULT_QUANTIZER,
+    speed_preset: str = DEFAULT_PRESET,
+    key_interval_s: float = KEY_INTERVAL_S,
+) -> Callable:
+    """A factory ``(width, height, fps) -> encoder`` for ``McapWriter(image_format="h264")``: x264 at constant
+    quality ``quantizer``, High profile without B-frames (as Foxglove plays it), SPS/PPS before every key frame."""
+    from teleview.transport.h264_encoder import H264Encoder
+
+    if not 0 <= int(quantizer) <= 50:
+        raise ValueError(f"H.264 quantizer must be 0 to 50, got {quantizer}")
+
+    def make(width: int, height: int, fps: float):
+        return H264Encoder(
+            width,
+            height,
+            fps=fps,
+            key_interval=max(1, round(key_interval_s * fps)),
+            quantizer=int(quantizer),
+            speed_preset=speed_preset,
+            profile="high",
+        )
+
+    return make
+
+
+def h264_decoder():
+    """A new H.264 decoder (``McapSource(video_decoder=h264_decoder)``)."""
+    from teleview.transport.h264_decoder import H264Decoder
+
+    return H264Decoder()
