@@ -34,6 +34,7 @@ COMMAND_MODULES = [
     "teleview.cli.console_cmd",
     "teleview.cli.immersive_cmd",
     "teleview.cli.eval_cmd",
+    "teleview.cli.rig_cmd",
 ]
 
 for _name in COMMAND_MODULES:

@@ -11,6 +11,13 @@ from .kitti import (
 from .load import load_rig
 from .model import Box, CameraSpec, LidarSpec, Rig, RigError
 from .opencv_fs import read_opencv_rig
+from .ros_yaml import (
+    camera_info_rig,
+    camera_info_yaml,
+    kalibr_camchain_yaml,
+    read_kalibr_rig,
+    with_camera_info,
+)
 from .toml_io import read_rig_toml, rig_from_toml, rig_to_toml, save_rig
 
 __all__ = [
@@ -31,4 +38,9 @@ __all__ = [
     "read_kitti_raw_calib",
     "kitti_raw_rig",
     "read_opencv_rig",
+    "camera_info_rig",
+    "camera_info_yaml",
+    "with_camera_info",
+    "read_kalibr_rig",
+    "kalibr_camchain_yaml",
 ]

@@ -4,6 +4,8 @@
 - a folder holding ``calib_cam_to_cam.txt`` (or that file, or ``calib_velo_to_cam.txt``): KITTI raw calibration;
 - a KITTI object root (a folder with ``calib/``): the first calib file in it;
 - a ``*.txt`` with ``P0:`` .. ``Tr_velo_to_cam:`` lines: KITTI object calibration;
+- a ROS ``camera_info`` YAML (``image_width``, ``camera_matrix``, ``distortion_coefficients``): a one-camera rig;
+- a Kalibr ``camchain.yaml`` (``cam0:`` with ``intrinsics``): its cameras (:mod:`teleview.rig.ros_yaml`);
 - ``*.yaml``, ``*.yml``, ``*.xml`` (or text starting ``%YAML`` / ``<?xml``): OpenCV FileStorage stereo calibration.
 """
 
@@ -14,6 +16,7 @@ from pathlib import Path
 from .kitti import kitti_object_rig, kitti_raw_rig
 from .model import Rig, RigError
 from .opencv_fs import OPENCV_SUFFIXES, read_opencv_rig
+from .ros_yaml import camera_info_rig, read_kalibr_rig, yaml_kind
 from .toml_io import read_rig_toml
 
 __all__ = ["load_rig", "rig_format"]
@@ -22,7 +25,8 @@ _RAW_FILES = ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_vel
 
 
 def rig_format(path: str | Path) -> str:
-    """Which reader ``load_rig`` uses: 'rig.toml', 'kitti-raw', 'kitti-object' or 'opencv'."""
+    """Which reader ``load_rig`` uses: 'rig.toml', 'kitti-raw', 'kitti-object', 'camera-info', 'kalibr' or
+    'opencv'."""
     p = Path(path)
     if p.is_dir():
         if (p / "calib_cam_to_cam.txt").is_file():
@@ -40,6 +44,9 @@ def rig_format(path: str | Path) -> str:
     suffix = p.suffix.lower()
     if suffix == ".toml":
         return "rig.toml"
+    if suffix in (".yaml", ".yml"):
+        kind = yaml_kind(p.read_bytes()[:2048].decode("utf-8", errors="replace"))
+        return kind or "opencv"
     if suffix in OPENCV_SUFFIXES:
         return "opencv"
     if p.name in _RAW_FILES:
@@ -87,6 +94,10 @@ def _load(p: Path, options: dict) -> Rig:
         return read_rig_toml(p)
     if fmt == "opencv":
         return read_opencv_rig(p, **options)
+    if fmt == "camera-info":
+        return camera_info_rig(p, **options)
+    if fmt == "kalibr":
+        return read_kalibr_rig(p, **options)
     if fmt == "kitti-raw":
         return kitti_raw_rig(p if p.is_dir() else p.parent, **options)
     if p.is_dir():
