@@ -99,6 +99,12 @@ def video_topic(camera: str) -> str:
     return f"/{camera}/video"
 
 
+def video_size(width: int, height: int) -> tuple[int, int]:
+    """The size an image is coded at in an H.264 recording: the width rounded up to a multiple of 8, the height to
+    an even number (the padding repeats the last column and row; replay crops it off)."""
+    return -(-int(width) // 8) * 8, -(-int(height) // 2) * 2
+
+
 #: how a recording stores camera images: one JPEG or PNG per frame, or an H.264 stream per camera
 IMAGE_FORMATS = ("jpeg", "png", "h264")
 
@@ -260,8 +266,8 @@ class McapWriter:
     ``image_format`` is ``"jpeg"`` (``jpeg_quality`` 0-100), ``"png"`` (lossless) or ``"h264"``: one H.264 stream
     per camera, made by ``video_encoder(width, height, fps)`` (an object whose ``encode(image, capture_ns)`` returns
     access units with ``data`` and ``capture_ns``, and ``close()``; :mod:`teleview.sources.video` builds one on the
-    GStreamer encoder). An image with an odd width or height is encoded with its last column or row repeated (H.264
-    needs even sizes); replay crops it back to the rig's size. ``compression`` of the
+    GStreamer encoder). An image is coded at :func:`video_size` (its last column and row repeated up to a width that
+    is a multiple of 8 and an even height); replay crops it back to the rig's size. ``compression`` of the
     chunks that hold scans and small records (images are stored as they are encoded) is ``"zstd"``, ``"lz4"`` or ``""``. ``fsync=True`` also forces each sample to the disk (power
     loss), not only to the OS (a process crash). Use as a context manager or call :meth:`close`.
     """
@@ -513,8 +519,12 @@ class McapWriter:
         """Encode one frame into its camera's H.264 stream and write the access units that come out."""
         img = frame.image
         h, w = img.shape[:2]
-        if h % 2 or w % 2:  # H.264 codes 4:2:0 in even sizes: repeat the last row/column
-            img = np.pad(img, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+        pw, ph = video_size(w, h)
+        if (pw, ph) != (
+            w,
+            h,
+        ):  # 4:2:0 needs even sizes, the encoder's fast path widths of 8: repeat the edges
+            img = np.pad(img, ((0, ph - h), (0, pw - w), (0, 0)), mode="edge")
         size = (img.shape[1], img.shape[0])
         have = self._encoders.get(frame.camera)
         if have is None or have[0] != size:
@@ -833,8 +843,8 @@ class McapSource(Source):
     ``on_damage`` is called with each :class:`Damage` as it is found (for a warning in a live display).
     ``video_decoder()`` makes a decoder per camera for H.264 recordings (an object whose ``decode(data)`` returns the
     RGB image of one access unit, or ``None`` before the first key frame; :mod:`teleview.sources.video` builds one on
-    GStreamer, and ``teleview.sources.open_source`` passes it). A decoded image one row or column larger than the
-    rig's camera (the padding of an odd size) is cropped to the rig's size.
+    GStreamer, and ``teleview.sources.open_source`` passes it). A decoded image of the rig camera's
+    :func:`video_size` is cropped to the camera's size.
     """
 
     def __init__(
@@ -1223,7 +1233,7 @@ class McapSource(Source):
         spec = self.rig.cameras.get(camera)
         if spec is not None:
             w, h = spec.model.width, spec.model.height
-            if img.shape[1] - w in (0, 1) and img.shape[0] - h in (0, 1) and img.shape[:2] != (h, w):
+            if (img.shape[1], img.shape[0]) == video_size(w, h) != (w, h):
                 img = np.ascontiguousarray(img[:h, :w])
         return Frame(img, camera, t, seq)
 
