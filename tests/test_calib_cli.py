@@ -87,7 +87,8 @@ def test_calib_assess_writes_figure_and_json(tmp_path):
     fig = tmp_path / "fig.png"
     js = tmp_path / "a.json"
     res = runner.invoke(
-        app, ["calib", "assess", "--placements", "4", "--figure", str(fig), "--json", str(js)]
+        app,
+        ["calib", "assess", "--target-only", "--placements", "4", "--figure", str(fig), "--json", str(js)],
     )
     assert res.exit_code == 0, res.output
     data = json.loads(js.read_text())

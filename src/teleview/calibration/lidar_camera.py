@@ -209,6 +209,15 @@ class EdgeFrame:
     image: np.ndarray
     points_in_lidar: np.ndarray
 
+    def __post_init__(self) -> None:
+        shape = np.shape(self.image)
+        if len(shape) < 2 or tuple(shape[:2]) != (self.camera.height, self.camera.width):
+            got = f"{shape[1]}x{shape[0]}" if len(shape) >= 2 else f"shape {shape}"
+            raise ValueError(
+                f"image is {got} but camera {self.camera.name!r} is {self.camera.width}x{self.camera.height}: "
+                "the image must come from the camera whose calibration is given"
+            )
+
 
 def _bilinear(field: np.ndarray, uv: np.ndarray) -> np.ndarray:
     h, w = field.shape

@@ -35,7 +35,8 @@ def write_report(calibration, out_dir: str | Path, skipped: list[tuple[str, str]
     out.mkdir(parents=True, exist_ok=True)
     res, prob = calibration.result, calibration.problem
     names = param_names(calibration.model)
-    lines = [f"# Calibration report ({calibration.model} lens model)", ""]
+    lens = calibration.lens.describe() if getattr(calibration, "lens", None) else calibration.model
+    lines = [f"# Calibration report (lens model {lens})", ""]
     lines += [
         f"{len(prob.object_points)} views, {res.n_outliers} corners rejected as outliers, residual sigma {res.sigma_px:.3f} px.",
         "",

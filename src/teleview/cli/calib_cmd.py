@@ -11,6 +11,43 @@ import typer
 
 from teleview.cli.errors import FORCE_HELP, fail
 
+#: the --model help of the commands that calibrate (the names are teleview.calibration.models.LENS_MODELS)
+MODEL_HELP = (
+    "Lens model, by its free distortion coefficients: k1k2 (Zhang's; OpenCV's CALIB_ZERO_TANGENT_DIST | "
+    "CALIB_FIX_K3), k1k2k3 (radial only), pinhole4 (k1 k2 p1 p2, Bouguet's), pinhole5 (k1 k2 p1 p2 k3, OpenCV's "
+    "default), rational8 (k1..k6 p1 p2), fisheye (k1..k4 of OpenCV's fisheye model)."
+)
+FIX_HELP = (
+    "Hold a parameter at a value instead of solving for it, NAME=VALUE (k1..k6, p1, p2, fx, fy, cx, cy; "
+    "fisheye k1..k4); NAME alone holds it at 0. Repeat for several: --fix k3=0 --fix cx=319.5."
+)
+
+
+def _parse_fix(items: list[str]) -> dict[str, float]:
+    """--fix NAME=VALUE (or NAME, meaning 0) items as a dict; a bad item is a one-line user error."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, eq, value = item.partition("=")
+        name = name.strip()
+        try:
+            out[name] = float(value) if eq else 0.0
+        except ValueError:
+            fail(f"--fix {item!r}: expected NAME=VALUE with a number, e.g. k3=0 or cx=319.5")
+        if not name or not math.isfinite(out[name]):
+            fail(f"--fix {item!r}: expected NAME=VALUE with a finite number, e.g. k3=0 or cx=319.5")
+    return out
+
+
+def _lens(model: str, fix: list[str]):
+    """The lens model of --model and --fix, or a one-line user error naming the option."""
+    from teleview.calibration.models import lens_model
+
+    try:
+        return lens_model(model, _parse_fix(fix))
+    except ValueError as exc:
+        fail(f"--model {model!r}" + (f" --fix {' '.join(fix)}" if fix else "") + f": {exc}")
+
+
 calib_app = typer.Typer(
     name="calib",
     help="Calibration (thesis Paper I): target-based calibration of one camera or a rig in one bundle adjustment "
@@ -33,9 +70,8 @@ def target(
     ),
     board: Path = typer.Option(..., "--board", help="Board TOML (examples/calib/*.toml)."),
     out: Path = typer.Option(Path("rig.toml"), "--out", help="Where to write the calibrated rig."),
-    model: str = typer.Option(
-        "pinhole5", "--model", help="Lens model: pinhole4, pinhole5, rational8, fisheye."
-    ),
+    model: str = typer.Option("pinhole5", "--model", help=MODEL_HELP),
+    fix: list[str] = typer.Option([], "--fix", metavar="NAME=VALUE", help=FIX_HELP),
     name_pattern: str = typer.Option(
         r"(?P<camera>.*?)[_-]?(?P<frame>\d+)$",
         "--name-pattern",
@@ -59,6 +95,7 @@ def target(
     from teleview.rig.toml_io import save_rig
 
     console = Console(width=max(Console().width, 150))
+    lens = _lens(model, fix)
     missing = [str(p) for p in images if not p.is_file()]
     if missing:
         fail(f"image file(s) not found: {', '.join(missing[:5])}")
@@ -75,11 +112,14 @@ def target(
         console.print(f"[yellow]skipped[/] {path}: {why}")
     try:
         views, sizes = views_from_detections(det.detections, name_pattern)
-        cal = calibrate_rig(views, sizes, model=model, reject_outliers=not no_outliers)
+        cal = calibrate_rig(views, sizes, model=lens, reject_outliers=not no_outliers)
     except (CalibrationError, ValueError) as exc:
         fail(str(exc))
     elapsed = time.perf_counter() - t0
-    table = Table(title=f"{len(det.detections)} images used, {len(det.skipped)} skipped, {elapsed:.1f} s")
+    table = Table(
+        title=f"{len(det.detections)} images used, {len(det.skipped)} skipped, {elapsed:.1f} s; "
+        f"lens model {lens.describe()}"
+    )
     for col in ("camera", "RMS px", "fx", "fy", "cx", "cy", "distortion"):
         table.add_column(col)
     for name, cam in cal.cameras.items():
@@ -87,10 +127,10 @@ def target(
         table.add_row(
             name,
             f"{cal.rms_px[name]:.3f}",
-            f"{cam.fx:.2f}±{s['fx']:.2f}",
-            f"{cam.fy:.2f}±{s['fy']:.2f}",
-            f"{cam.cx:.2f}±{s['cx']:.2f}",
-            f"{cam.cy:.2f}±{s['cy']:.2f}",
+            *(
+                f"{getattr(cam, n):.2f}±{s[n]:.2f}" if n in lens.free else f"{getattr(cam, n):.2f} held"
+                for n in ("fx", "fy", "cx", "cy")
+            ),
             ", ".join(f"{d:.3g}" for d in cam.dist),
         )
     console.print(table)
@@ -123,28 +163,37 @@ def assess(
     placements: int = typer.Option(
         12, "--placements", help="Board placements the dolly runs its program for."
     ),
-    model: str = typer.Option("pinhole5", "--model", help="Lens model to calibrate with."),
+    model: str = typer.Option("pinhole5", "--model", help=MODEL_HELP),
     rig_path: Path | None = typer.Option(
         None, "--rig", help="Assess this calibration (any rig format) instead of simulating: needs --grid."
     ),
     grid_path: Path | None = typer.Option(
         None,
         "--grid",
-        help="TOML telling each view's [row, column] and the known spacings (docs/calibration.md).",
+        help="TOML telling each view's \\[row, column] and the known spacings (docs/calibration.md).",
     ),
     targetless: Path | None = typer.Option(
         None,
         "--targetless",
-        help="Also render the dolly's 15 views of a textured scene into this folder and "
-        "calibrate them with pycolmap (SfM, scaled by the known dolly travel): the thesis's target-based against "
-        "targetless comparison. Takes minutes.",
+        help="Keep the rendered views and the structure-from-motion model of the targetless calibration in this "
+        "folder (default: a temporary folder, removed afterwards).",
+    ),
+    target_only: bool = typer.Option(
+        False,
+        "--target-only",
+        help="Only the target-based calibrations (seconds): leave out the targetless one (structure from motion, "
+        "about 40 s).",
     ),
     force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
-    """The thesis's identity-constraint assessment. By default on the simulated dolly (3 cameras x 5 positions):
-    calibrate the 15 views as independent cameras and with the rig constraint (and, with --targetless, by SfM),
-    score them against the constraints and the exact ground truth. With --rig and --grid: score a calibration of
-    your own grid dataset against its constraints."""
+    """The thesis's identity-constraint assessment (Paper I): target-based against targetless calibration.
+
+    By default on the simulated dolly (3 cameras x 5 positions, a board shown at each): calibrate the 15 views
+    from the board as independent cameras (Zhang's method, as the thesis's AMCC) and with the rig constraint, and
+    from ordinary images of a textured scene by structure from motion (pycolmap, scaled by the known dolly travel;
+    the thesis's Bundler and VisualSFM); score each against the constraints and the exact ground truth. Shows
+    each step on stderr; about a minute on 2 cores (seconds with --target-only). With --rig and --grid: score a
+    calibration of your own grid dataset against its constraints."""
     from rich.console import Console
 
     from teleview.calibration.assessment import (
@@ -172,7 +221,11 @@ def assess(
     if json_out is not None:
         check_output(json_out, force=force, inputs=[*inputs, figure], option="--json")
     if targetless is not None:
+        if target_only:
+            fail("--targetless keeps the targetless calibration's files: it cannot go with --target-only")
         check_output(targetless, force=force, inputs=inputs, option="--targetless", folder=True)
+    lens = _lens(model, [])
+    model = lens.layout
     if rig_path is not None:
         from teleview.calibration.assessment import load_grid
         from teleview.rig.load import load_rig
@@ -193,7 +246,19 @@ def assess(
         if json_out is not None:
             write_text(json_out, json.dumps(a.summary(), indent=2))
         return
+    import time
+
+    steps = 3 if target_only else 5
+    t_start = time.perf_counter()
+
+    def step(k: int, text: str) -> None:
+        typer.echo(f"[{k}/{steps}] {text} ({time.perf_counter() - t_start:.0f} s)", err=True)
+
     cfg = DollyConfig(noise_px=noise_px, n_placements=placements)
+    step(
+        1,
+        f"simulating the dolly: {cfg.n_cameras} cameras x {cfg.n_positions} positions, {placements} board placements",
+    )
     data = simulate_dolly(cfg)
     truth = GridEstimate(
         "truth",
@@ -206,33 +271,47 @@ def assess(
         data.world_from_camera,
     )
     results = []
-    for rig, label in ((False, "every view alone"), (True, "rig-constrained")):
-        cal = calibrate_rig(data.views(rig), data.image_sizes(rig), model=model)
+    for k, (rig, label) in enumerate(((False, "every view alone"), (True, "rig-constrained")), start=2):
+        step(k, f"target-based calibration, {label} ({lens.describe()})")
+        cal = calibrate_rig(data.views(rig), data.image_sizes(rig), model=lens)
         est = estimate_from_calibration(cal, cfg.n_cameras, cfg.n_positions, rig, label)
         results.append(
             assess_grid(est, cfg.n_cameras, cfg.n_positions, cfg.camera_spacing_m, cfg.dolly_step_m, truth)
         )
-    if targetless is not None:
-        import time
+    if not target_only:
+        import tempfile
 
         from teleview.calibration.targetless import calibrate_targetless, render_dolly
 
-        t0 = time.perf_counter()
-        paths = render_dolly(data, targetless / "images")
-        t1 = time.perf_counter()
-        travel = (cfg.n_positions - 1) * cfg.dolly_step_m
-        res = calibrate_targetless(
-            paths, targetless / "colmap", ("cam0@pos0", f"cam0@pos{cfg.n_positions - 1}", travel)
+        with tempfile.TemporaryDirectory(prefix="teleview-assess-") as tmp:
+            folder = Path(tmp) if targetless is None else targetless
+            n_views = cfg.n_cameras * cfg.n_positions
+            step(4, f"targetless calibration: rendering the {n_views} views of a textured scene")
+            paths = render_dolly(data, folder / "images")
+            step(5, f"targetless calibration: structure from motion on the {n_views} views (pycolmap)")
+            travel = (cfg.n_positions - 1) * cfg.dolly_step_m
+            with _quiet_colmap():
+                res = calibrate_targetless(
+                    paths, folder / "colmap", ("cam0@pos0", f"cam0@pos{cfg.n_positions - 1}", travel)
+                )
+        typer.echo(
+            f"targetless: {len(res.cameras)} of {len(paths)} views registered, "
+            f"reprojection {res.mean_reprojection_error_px:.3f} px",
+            err=True,
         )
-        console.print(
-            f"targetless: rendered in {t1 - t0:.1f} s, SfM in {time.perf_counter() - t1:.1f} s, "
-            f"{len(res.cameras)} of {len(paths)} views registered"
-        )
-        est = estimate_from_cameras(res.cameras, cfg.n_cameras, cfg.n_positions, "targetless (SfM)", model)
+        try:
+            est = estimate_from_cameras(
+                res.cameras, cfg.n_cameras, cfg.n_positions, "targetless (SfM)", model
+            )
+        except ValueError as exc:
+            fail(str(exc))
         results.append(
             assess_grid(est, cfg.n_cameras, cfg.n_positions, cfg.camera_spacing_m, cfg.dolly_step_m, truth)
         )
+    typer.echo(f"done in {time.perf_counter() - t_start:.0f} s", err=True)
     summary = [a.summary() for a in results]
+    kinds = "target-based (board)" + ("" if target_only else " against targetless (structure from motion)")
+    console.print(f"{kinds}, scored against the identity constraints and the exact cameras:")
     for s in summary:
         t = s["truth"]
         console.print(
@@ -249,7 +328,13 @@ def assess(
             json_out,
             json.dumps(
                 {
-                    "config": {"noise_px": noise_px, "placements": placements, "model": model},
+                    "config": {
+                        "noise_px": noise_px,
+                        "placements": placements,
+                        "model": lens.name,
+                        "lens_model": lens.describe(),
+                        "targetless": not target_only,
+                    },
                     "methods": summary,
                 },
                 indent=2,
@@ -258,19 +343,37 @@ def assess(
         console.print(f"wrote {json_out}")
 
 
+class _quiet_colmap:
+    """Hold COLMAP's own log (thousands of lines on stderr) to its warnings while the assessment runs it."""
+
+    def __enter__(self):
+        import pycolmap
+
+        self._level = pycolmap.logging.minloglevel
+        pycolmap.logging.minloglevel = 1  # warnings and errors only
+        return self
+
+    def __exit__(self, *exc):
+        import pycolmap
+
+        pycolmap.logging.minloglevel = self._level
+        return False
+
+
 @calib_app.command("targetless")
 def targetless(
     images: list[Path] = typer.Argument(..., help="Ordinary scene images, all in one folder (PNG/JPEG)."),
     known_distance: tuple[str, str, float] = typer.Option(
         ...,
         "--known-distance",
-        help="Two image names (without extension) and the distance in metres between their camera centres: "
-        "the scale.",
+        metavar="IMAGE_A IMAGE_B METRES",
+        help="Two image names (without extension) and the distance in metres between their camera centres, "
+        "the scale, as three values: --known-distance cam0@pos0 cam0@pos4 0.4",
     ),
     grid_path: Path | None = typer.Option(
         None,
         "--grid",
-        help="Rig grid TOML (as for `assess`): each image's [camera, position]. Holds the rig structure: one set "
+        help="Rig grid TOML (as for `assess`): each image's \\[camera, position]. Holds the rig structure: one set "
         "of intrinsics per physical camera, one relative pose per camera down the positions.",
     ),
     work: Path = typer.Option(Path("colmap"), "--work", help="Folder for COLMAP's database and model."),
@@ -362,6 +465,40 @@ def _refine_with_restarts(frames, start, offset: float, restarts: int):
     return est, info
 
 
+def _check_image_matches_camera(path: Path, rgb, cam, rig_path: Path) -> None:
+    """Refuse an image the rig's camera did not take: another size, or (in a KITTI object folder) a frame whose
+    own calibration file gives the camera other intrinsics. Refining against it would report a correction that
+    is only the mismatch."""
+    import re
+
+    import numpy as np
+
+    h, w = rgb.shape[:2]
+    if (w, h) != (cam.width, cam.height):
+        fail(
+            f"{path}: the image is {w}x{h} but camera {cam.name!r} of {rig_path} is {cam.width}x{cam.height}; "
+            "give images this camera took, with the rig of their own calibration"
+        )
+    # KITTI object layout: <root>/image_N/<frame>.png beside <root>/calib/<frame>.txt
+    own = path.parent.parent / "calib" / (path.stem + ".txt")
+    m = re.fullmatch(r"image_(\d)", path.parent.name)
+    if m is None or not own.is_file() or own.resolve() == Path(rig_path).resolve():
+        return
+    from teleview.rig.kitti import kitti_object_rig
+    from teleview.rig.model import RigError
+
+    try:
+        theirs = kitti_object_rig(own, image_size=(w, h)).camera(f"cam{m.group(1)}")
+    except (RigError, KeyError):
+        return
+    if not np.allclose(theirs.K, cam.K, rtol=1e-6, atol=1e-9):
+        fail(
+            f"{path}: its own calibration {own} gives fx {theirs.fx:.2f}, cx {theirs.cx:.2f}, cy {theirs.cy:.2f} "
+            f"but camera {cam.name!r} of {rig_path} has fx {cam.fx:.2f}, cx {cam.cx:.2f}, cy {cam.cy:.2f}; "
+            "give images this camera took, with the rig of their own calibration"
+        )
+
+
 @calib_app.command("lidar")
 def lidar(
     rig_path: Path = typer.Argument(
@@ -432,10 +569,12 @@ def lidar(
         fail(str(exc))
     frames = []
     for ip, sp in zip(image, scan, strict=True):
+        rgb = read_image_rgb(ip)
+        _check_image_matches_camera(ip, rgb, cam, rig_path)
         points, _ = read_velodyne_bin(sp)
         if not len(points):
             fail(f"{sp}: an empty scan (expected float32 x y z reflectance records)")
-        frames.append(EdgeFrame(cam, read_image_rgb(ip), points.astype(np.float64)))
+        frames.append(EdgeFrame(cam, rgb, points.astype(np.float64)))
     start = rig.camera_from_lidar(camera, lidar_name)
     profiled = offset is None
     try:
