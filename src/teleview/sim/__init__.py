@@ -11,6 +11,7 @@ See docs/sim.md.
 from .config import (
     BoomConfig,
     CameraConfig,
+    DriveConfig,
     LidarConfig,
     LightConfig,
     MoverConfig,
@@ -25,6 +26,7 @@ __all__ = [
     "SimConfig",
     "SimConfigError",
     "CameraConfig",
+    "DriveConfig",
     "LidarConfig",
     "TunnelConfig",
     "BoomConfig",

@@ -18,12 +18,16 @@ __all__ = [
     "BoomConfig",
     "MoverConfig",
     "LightConfig",
+    "DriveConfig",
     "SimConfig",
     "SimConfigError",
 ]
 
 #: walking speeds the issue asks for (a person walks at 0.7 to 2.8 m/s)
 PERSON_SPEED_RANGE_M_S = (0.7, 2.8)
+#: how fast the simulated machine may drive (m/s) and turn (deg/s)
+MAX_DRIVE_SPEED_M_S = 5.0
+MAX_YAW_RATE_DEG_S = 45.0
 
 
 class SimConfigError(ValueError):
@@ -42,7 +46,8 @@ class CameraConfig:
     ``position_m`` is the optical centre in the rig frame; ``yaw_deg`` turns left about rig z, ``pitch_down_deg``
     tilts the optical axis down, ``roll_deg`` turns about the optical axis. ``dist`` are OpenCV distortion
     coefficients (k1, k2, p1, p2[, k3...]). ``sync_offset_ns`` delays every capture of this camera on the rig
-    clock (frame ``seq`` is taken at ``seq / rate_hz + sync_offset_ns``).
+    clock (frame ``seq`` is taken at ``seq / rate_hz + sync_offset_ns``). A frame's capture time is the middle
+    of its exposure, and the image is the scene at that instant (global shutter, no motion blur).
     """
 
     name: str
@@ -301,6 +306,57 @@ class LightConfig:
         _check(self.falloff_m > 0, "lights", "falloff_m must be positive")
 
 
+@dataclass(frozen=True)
+class DriveConfig:
+    """The machine drives on the floor: ``segments`` of (start_s, speed_m_s, yaw_rate_deg_s), each held until the
+    next one starts (the first starts at 0 s and also covers negative times), from ``start_m`` (x, y on the
+    floor, drift frame) heading ``heading_deg`` (about z, 0 = along the drift).
+
+    Within a segment the machine moves along its own x axis at constant speed and turns at a constant rate, so
+    its pose is exact in closed form (an arc). The drift frame is the world; the rig (cameras, lidar, boom,
+    lights) moves with the machine.
+    """
+
+    segments: tuple[tuple[float, float, float], ...] = ((0.0, 3.0, 0.0),)
+    start_m: tuple[float, float] = (0.0, 0.0)
+    heading_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        w = "drive"
+        _check(len(self.segments) >= 1, w, "segments needs at least one (start_s, speed_m_s, yaw_rate_deg_s)")
+        _check(
+            all(len(g) == 3 and all(math.isfinite(v) for v in g) for g in self.segments),
+            w,
+            f"segments must be (start_s, speed_m_s, yaw_rate_deg_s) finite numbers, got {self.segments}",
+        )
+        starts = [g[0] for g in self.segments]
+        _check(starts[0] == 0, w, f"the first segment must start at 0 s, got {starts[0]}")
+        _check(
+            all(b > a for a, b in zip(starts, starts[1:], strict=False)),
+            w,
+            f"segment start_s must increase, got {starts}",
+        )
+        _check(
+            all(0 <= g[1] <= MAX_DRIVE_SPEED_M_S for g in self.segments),
+            w,
+            f"speed_m_s must be in [0, {MAX_DRIVE_SPEED_M_S:g}], got {[g[1] for g in self.segments]}",
+        )
+        _check(
+            all(abs(g[2]) <= MAX_YAW_RATE_DEG_S for g in self.segments),
+            w,
+            f"yaw_rate_deg_s must be within +-{MAX_YAW_RATE_DEG_S:g}, got {[g[2] for g in self.segments]}",
+        )
+        _check(
+            len(self.start_m) == 2 and all(math.isfinite(v) for v in self.start_m),
+            w,
+            f"start_m must be (x, y) finite metres, got {self.start_m}",
+        )
+        _check(math.isfinite(self.heading_deg), w, f"heading_deg must be finite, got {self.heading_deg}")
+
+
 def _default_cameras() -> tuple[CameraConfig, ...]:
     return (
         CameraConfig("cam_a", position_m=(0.6, 0.35, 2.3)),
@@ -327,6 +383,8 @@ class SimConfig:
     movers: tuple[MoverConfig, ...] = field(default_factory=_default_movers)
     lights: LightConfig = field(default_factory=LightConfig)
     rig_name: str = "sim_mine_drift"
+    #: the machine drives (``None``: it stands at the drift frame's origin)
+    drive: DriveConfig | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -347,6 +405,8 @@ class SimConfig:
             self.lidar.validate()
         if self.boom is not None:
             self.boom.validate()
+        if self.drive is not None:
+            self.drive.validate()
 
     # -- presets for tests and previews -----------------------------------------------------------------------
     def with_camera_size(self, width: int, height: int) -> SimConfig:

@@ -3,16 +3,30 @@
 The machine stands still, so each camera's and the lidar's view of the static scene (tunnel and boom) is cast once,
 exactly, at construction (and once per new virtual camera); every frame then casts only the moving objects against
 those layers. Movers cast no shadows, so the static layers stay exact.
+
+When the machine drives (``SimConfig.drive``), the drift frame is the world and the rig moves in it: every camera
+frame casts its whole view at its capture time (seconds for a 1280x720 frame on two cores: use smaller cameras
+for long runs), and every lidar column is cast from the rig's pose at that column's own time, so a sweep is
+skewed as a real one is. ``world_from_rig(t_ns)`` and ``pose_trajectory(times_ns)`` give the exact poses.
 """
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from teleview.geometry import CameraModel, transform_directions, transform_points
+from teleview.geometry import (
+    CameraModel,
+    as_transform,
+    invert,
+    rotation_z,
+    transform_directions,
+    transform_points,
+)
+from teleview.motion import Trajectory, se3_exp
 from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
 
@@ -96,8 +110,14 @@ class MineDrift:
         self.paths = [MoverPath(m) for m in self.cfg.movers]
         self._views: OrderedDict[tuple, StaticLayers] = OrderedDict()
         self._camera_layers: dict[str, StaticLayers] = {}
+        self._drive_setup()
         for c in self.cfg.cameras:
             model = self.rig.camera(c.name)
+            if self.moving:
+                self._check_inside(
+                    transform_points(self.world_from_rig(0), model.centre_in_world), f"camera {c.name!r}"
+                )
+                continue
             self._check_inside(model.centre_in_world, f"camera {c.name!r}")
             self._camera_layers[c.name] = self._cast_view(model)
         self.lidar_model: LidarModel | None = None
@@ -115,8 +135,62 @@ class MineDrift:
             use_boom = t_boom < t_tun
             self._lidar_t_static = np.where(use_boom, t_boom, t_tun)
             self._lidar_refl_static = np.where(use_boom, refl_boom, refl_tun).astype(np.float64)
+            # the boom rides with the lidar: its hits stay the same whatever the machine's pose
+            self._lidar_t_boom = t_boom
+            self._lidar_refl_boom = refl_boom.astype(np.float64)
         if warm_up:
             self.warm_up()
+
+    # -- the machine's motion -----------------------------------------------------------------------------------
+    def _drive_setup(self) -> None:
+        d = self.cfg.drive
+        self.moving = d is not None
+        if d is None:
+            return
+        self._seg_start_s = np.array([g[0] for g in d.segments], dtype=np.float64)
+        self._seg_twist = np.array(
+            [[g[1], 0.0, 0.0, 0.0, 0.0, math.radians(g[2])] for g in d.segments], dtype=np.float64
+        )
+        pose = as_transform(rotation_z(math.radians(d.heading_deg)), [d.start_m[0], d.start_m[1], 0.0])
+        starts = [pose]
+        for k in range(len(d.segments) - 1):
+            dt = self._seg_start_s[k + 1] - self._seg_start_s[k]
+            starts.append(starts[-1] @ se3_exp(dt * self._seg_twist[k]))
+        self._seg_pose = np.stack(starts)
+
+    def world_from_rig(self, t_ns):
+        """The machine's exact pose in the drift frame at ``t_ns`` ((4, 4), or (N, 4, 4) for an array); the
+        identity when it stands."""
+        scalar = np.ndim(t_ns) == 0
+        t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        if not self.moving:
+            out = np.broadcast_to(np.eye(4), (len(t), 4, 4)).copy()
+        else:
+            ts = t.astype(np.float64) * 1e-9
+            k = np.clip(
+                np.searchsorted(self._seg_start_s, ts, side="right") - 1, 0, len(self._seg_start_s) - 1
+            )
+            dt = ts - self._seg_start_s[k]
+            out = np.einsum("nij,njk->nik", self._seg_pose[k], se3_exp(dt[:, None] * self._seg_twist[k]))
+        return out[0] if scalar else out
+
+    def pose_trajectory(self, times_ns) -> Trajectory:
+        """The exact poses at ``times_ns`` as a :class:`~teleview.motion.Trajectory` (source 'sim truth')."""
+        t = np.asarray(times_ns, dtype=np.int64)
+        return Trajectory(t, self.world_from_rig(t), "sim truth")
+
+    def _scene_at(self, t_ns: int) -> Scene:
+        """The scene arrays with the boom and the lights (both on the machine) placed in the drift frame."""
+        s = self.scene
+        w = self.world_from_rig(int(t_ns))
+        lights = s.lights.copy()
+        lights[:, :3] = transform_points(w, s.lights[:, :3])
+        boom = s.boom
+        if boom.shape[0] == 15:
+            box_from_rig = as_transform(boom[:9].reshape(3, 3), boom[9:12])
+            box_from_world = box_from_rig @ invert(w)
+            boom = np.concatenate([box_from_world[:3, :3].ravel(), box_from_world[:3, 3], boom[12:]])
+        return replace(s, boom=boom, lights=lights)
 
     # -- static layers ------------------------------------------------------------------------------------------
     def _check_inside(self, point, what: str) -> None:
@@ -125,7 +199,9 @@ class MineDrift:
                 f"{what}: centre {np.round(point, 3).tolist()} (rig frame, m) is not inside the drift"
             )
 
-    def _cast_static(self, origin: np.ndarray, dirs: np.ndarray, parallel: bool = True):
+    def _cast_static(
+        self, origin: np.ndarray, dirs: np.ndarray, parallel: bool = True, scene: Scene | None = None
+    ):
         n = dirs.shape[0]
         t_tun = np.empty(n)
         t_boom = np.empty(n)
@@ -133,7 +209,7 @@ class MineDrift:
         rgb_boom = np.empty((n, 3), np.float32)
         refl_tun = np.empty(n, np.float32)
         refl_boom = np.empty(n, np.float32)
-        s = self.scene
+        s = self.scene if scene is None else scene
         kernel = cast_static_parallel if parallel else cast_static_serial
         kernel(
             np.ascontiguousarray(origin, dtype=np.float64),
@@ -154,7 +230,7 @@ class MineDrift:
         )
         return t_tun, t_boom, rgb_tun, rgb_boom, refl_tun, refl_boom
 
-    def _cast_view(self, cam: CameraModel, parallel: bool = True) -> StaticLayers:
+    def _cast_view(self, cam: CameraModel, parallel: bool = True, scene: Scene | None = None) -> StaticLayers:
         h, w = cam.height, cam.width
         origin = cam.centre_in_world
         uv = cam.pixel_grid()
@@ -162,7 +238,7 @@ class MineDrift:
         d_cam = np.column_stack([xy, np.ones(len(xy))])
         d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
         dirs = np.ascontiguousarray(transform_directions(cam.world_from_camera, d_cam))
-        t_tun, t_boom, rgb_tun, rgb_boom, _, _ = self._cast_static(origin, dirs, parallel)
+        t_tun, t_boom, rgb_tun, rgb_boom, _, _ = self._cast_static(origin, dirs, parallel, scene)
         boom_front = t_boom < t_tun
         t_with = np.where(boom_front, t_boom, t_tun)
         dz = np.ascontiguousarray(d_cam[:, 2])
@@ -204,7 +280,9 @@ class MineDrift:
             a.setflags(write=False)
         return layers
 
-    def _layers_for(self, camera: CameraModel | str) -> tuple[CameraModel, StaticLayers]:
+    def _layers_for(self, camera: CameraModel | str, t_ns: int = 0) -> tuple[CameraModel, StaticLayers]:
+        if self.moving:
+            return self._moving_layers(camera, int(t_ns))
         if isinstance(camera, str):
             if camera not in self._camera_layers:
                 raise KeyError(f"sim rig has no camera {camera!r}; it has {sorted(self._camera_layers)}")
@@ -230,6 +308,17 @@ class MineDrift:
         while len(self._views) > _MAX_CACHED_VIEWS:
             self._views.popitem(last=False)
         return camera, layers
+
+    def _moving_layers(self, camera: CameraModel | str, t_ns: int) -> tuple[CameraModel, StaticLayers]:
+        if isinstance(camera, str):
+            if camera not in self.rig.cameras:
+                raise KeyError(f"sim rig has no camera {camera!r}; it has {sorted(self.rig.cameras)}")
+            camera = self.rig.camera(camera)
+        elif not isinstance(camera, CameraModel) or camera.model != "pinhole":
+            raise TypeError("render: camera must be a pinhole CameraModel or a camera name")
+        moved = camera.with_pose(self.world_from_rig(t_ns) @ camera.world_from_camera)
+        self._check_inside(moved.centre_in_world, f"camera {camera.name!r} at {t_ns} ns")
+        return moved, self._cast_view(moved, scene=self._scene_at(t_ns))
 
     # -- movers -------------------------------------------------------------------------------------------------
     def mover_rows(self, t_ns) -> np.ndarray:
@@ -307,6 +396,7 @@ class MineDrift:
 
     # -- cameras ------------------------------------------------------------------------------------------------
     def _compose(self, cam: CameraModel, layers: StaticLayers, t_ns: int, want_without: bool):
+        s = self._scene_at(t_ns) if self.moving else self.scene
         img_with = layers.img_with.copy()
         depth_with = layers.depth_with.copy()
         if want_without:
@@ -321,7 +411,6 @@ class MineDrift:
             movers = self.mover_rows(int(t_ns))
             rects = self._rects(cam, movers)
             window = self._window(cam, rects, layers.monotone)
-            s = self.scene
             composite_movers(
                 layers.origin,
                 layers.dirs,
@@ -352,7 +441,7 @@ class MineDrift:
 
         Returns (image (H, W, 3) uint8 RGB, depth (H, W) float32 metres along camera z, 0 = nothing hit).
         """
-        cam, layers = self._layers_for(camera)
+        cam, layers = self._layers_for(camera, t_ns)
         if with_occluder:
             img, depth, _, _, _ = self._compose(cam, layers, t_ns, False)
             return img, depth
@@ -361,7 +450,7 @@ class MineDrift:
 
     def ground_truth(self, camera: CameraModel | str, t_ns: int) -> GroundTruth:
         """Exact ground truth of a rig camera (by name) or any CameraModel at time ``t_ns``."""
-        cam, layers = self._layers_for(camera)
+        cam, layers = self._layers_for(camera, t_ns)
         img, depth, img_wo, depth_wo, mask = self._compose(cam, layers, t_ns, True)
         return GroundTruth(img, depth, mask, img_wo, depth_wo, cam.name, int(t_ns))
 
@@ -386,6 +475,8 @@ class MineDrift:
         """Exact ranges (m, inf = no hit), reflectivity and per-ray times (ns) of scan ``seq``, all rays."""
         lm = self._lidar()
         times = lm.point_times_ns(seq)
+        if self.moving:
+            return (*self._moving_lidar_ranges(seq), times)
         n = lm.n_rays
         out_t = self._lidar_t_static.copy()
         out_refl = self._lidar_refl_static.copy()
@@ -408,6 +499,50 @@ class MineDrift:
                 out_refl,
             )
         return out_t, out_refl, times
+
+    def _moving_lidar_ranges(self, seq: int) -> tuple[np.ndarray, np.ndarray]:
+        """Exact ranges and reflectivity of scan ``seq`` with every column cast from the rig's pose at its time."""
+        lm = self._lidar()
+        b, c, n = lm.cfg.beams, lm.cfg.columns, lm.n_rays
+        col_times = lm.scan_start_ns(seq) + lm.column_offset_ns
+        w = self.world_from_rig(col_times)
+        origins = np.ascontiguousarray(w[:, :3, :3] @ self._lidar_origin + w[:, :3, 3])
+        dirs = np.ascontiguousarray(
+            np.einsum("cij,cbj->cbi", w[:, :3, :3], self._lidar_dirs.reshape(c, b, 3)).reshape(n, 3)
+        )
+        s = self.scene
+        no_boom = np.zeros(0)
+        t_tun = np.empty(n)
+        t_unused = np.empty(n)
+        rgb = np.empty((n, 3), np.float32)
+        rgb2 = np.empty((n, 3), np.float32)
+        refl_tun = np.empty(n, np.float32)
+        refl2 = np.empty(n, np.float32)
+        for k in range(c):
+            sl = slice(k * b, (k + 1) * b)
+            cast_static_serial(
+                origins[k], dirs[sl], s.tun, s.rough_a, s.rough_w, s.rough_p, no_boom, s.lights, s.shading,
+                t_tun[sl], rgb[sl], refl_tun[sl], t_unused[sl], rgb2[sl], refl2[sl],
+            )  # fmt: skip
+        use_boom = self._lidar_t_boom < t_tun
+        t_static = np.where(use_boom, self._lidar_t_boom, t_tun)
+        refl_static = np.where(use_boom, self._lidar_refl_boom, refl_tun).astype(np.float64)
+        if not self.paths:
+            return t_static, refl_static
+        # movers into the rig frame of each column's time (distances along a ray do not depend on the frame)
+        rows = self.mover_rows(col_times).copy()
+        rfw = np.linalg.inv(w)
+        rows[:, :, 1:4] = np.einsum("cij,cmj->cmi", rfw[:, :3, :3], rows[:, :, 1:4]) + rfw[:, None, :3, 3]
+        yaw = np.arctan2(w[:, 1, 0], w[:, 0, 0])[:, None]
+        heading = np.arctan2(rows[:, :, 5], rows[:, :, 4]) - yaw
+        rows[:, :, 4], rows[:, :, 5] = np.cos(heading), np.sin(heading)
+        out_t = np.empty(n)
+        out_refl = np.empty(n)
+        lidar_movers(
+            self._lidar_origin, self._lidar_dirs, b, np.ascontiguousarray(rows), t_static, refl_static,
+            s.lights, s.shading, out_t, out_refl,
+        )  # fmt: skip
+        return out_t, out_refl
 
     def _scan(self, seq: int, truth: bool) -> Scan:
         lm = self._lidar()
