@@ -147,10 +147,13 @@ def test_cli_from_timestamps_kitti(data_dir, tmp_path):
     out = tmp_path / "ts.json"
     proc = _cli("from-timestamps", str(data_dir / "kitti/raw_2011_09_26_drive_0001_timestamps"), "--rig",
                 str(data_dir / "kitti/raw_2011_09_26_calib"), "--streams", "image_02,image_03,velodyne_points",
-                "--scale", "0.25", "--json", str(out))  # fmt: skip
+                "--resolution-scale", "0.25", "--json", str(out))  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     rep = json.loads(out.read_text())
     pairs = {tuple(r["sensors"]): r for r in rep["pairs"]}
+    # the pixels Δd was computed at are named: a quarter of KITTI's rectified 1242x375, rounded
+    assert pairs[("cam2", "cam3")]["effect"]["resolution_px"] == ["310x94", "310x94"]
+    assert "310x94" in proc.stdout
     assert pairs[("cam2", "cam3")]["sync"]["mean_abs_ms"] == pytest.approx(0.55, abs=0.01)
     assert pairs[("cam2", "velodyne")]["sync"]["mean_abs_ms"] == pytest.approx(10.5, abs=0.05)
     proc = _cli("from-timestamps", str(tmp_path / "missing"))

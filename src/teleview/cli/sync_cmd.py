@@ -59,8 +59,9 @@ def figure_cmd(
 ) -> None:
     """Reproduce Paper II's experiments: mean Δd against Δt (0-25 ms) and speed (0.7-2.8 m/s) for a parallel and
     a 20°-converged pair; mean Δd against convergence 0-40°; all ray pairs against the principal ray. Exact means
-    over all pixel pairs. Writes dd_vs_dt, dd_vs_convergence, principal_vs_all (.png, .svg, .csv) and
-    distributions.csv."""
+    over all pixel pairs at --width x 3/4 of it. The means depend on that resolution: the command also gives the mean
+    Δd at 25 ms and 2.8 m/s at half the resolution, so you see how settled the figures are. Writes dd_vs_dt,
+    dd_vs_convergence, principal_vs_all (.png, .svg, .csv), distributions.csv and discretisation.csv."""
     from teleview.files import check_output
     from teleview.sync.figures import FigureSetup, reproduce
 
@@ -85,6 +86,12 @@ def figure_cmd(
     res = reproduce(out, setup)
     for p in res["plots"] + res["csv"]:
         typer.echo(str(p))
+    for d in res["discretisation"]:
+        typer.echo(
+            f"{d['arrangement']}: mean Δd at {d['sync_error_ms']:g} ms, {d['speed_m_s']:g} m/s = "
+            f"{d['mean_uncertainty_m']:.4f} m at {d['resolution']} px (exact over all pixel pairs); "
+            f"{d['half_resolution_mean_m']:.4f} m at {d['half_resolution']} ({d['relative_change']:+.1%})"
+        )
 
 
 @sync_app.command("design")
@@ -113,7 +120,8 @@ def design_cmd(
 ) -> None:
     """What sync accuracy the rig needs: per camera pair, the largest sync error Δt that keeps the mean depth
     uncertainty (eq. 5.2, and with --percentile that percentile of Δd too) at or under --max-uncertainty for
-    objects moving up to --speed."""
+    objects moving up to --speed. Pixel pairs are sampled from each camera's own resolution (shown per pair), so
+    the answer is the rig's, up to the sampling error of its 95 % interval; progress is shown per sample."""
     from rich.console import Console
     from rich.table import Table
 
@@ -145,10 +153,21 @@ def design_cmd(
     stats = [None] if percentile is None else [None, percentile]
     rows = []
     console = Console()
+    import time
+
+    n_pairs = len(specs) * (len(specs) - 1) // 2
+    t_start = time.monotonic()
     with console.status("sampling pixel pairs ...") as status:
         for i in range(len(specs)):
             for j in range(i + 1, len(specs)):
-                status.update(f"{specs[i].name} - {specs[j].name}")
+                label = f"pair {len(rows) + 1}/{n_pairs} {specs[i].name} - {specs[j].name}"
+                status.update(label)
+
+                def step(k, dt_s, label=label):
+                    status.update(
+                        f"{label}: sample {k}, Δt {dt_s * 1e3:.3f} ms, {time.monotonic() - t_start:.0f} s"
+                    )
+
                 answers = [
                     required_sync(
                         specs[i],
@@ -161,14 +180,18 @@ def design_cmd(
                         max_sync_error_s=max_sync_ms * 1e-3,
                         samples=samples,
                         seed=seed,
+                        on_step=step,
                     )  # fmt: skip
                     for q in stats
                 ]
                 best = min(answers, key=lambda a: a.max_sync_error_s)
+                res = [f"{s.model.width}x{s.model.height}" for s in (specs[i], specs[j])]
                 rows.append({"pair": [specs[i].name, specs[j].name], "answers": [a.as_dict() for a in answers],
-                             "required_sync_ms": best.max_sync_error_s * 1e3, "bounded": best.bounded})  # fmt: skip
+                             "required_sync_ms": best.max_sync_error_s * 1e3, "bounded": best.bounded,
+                             "resolution_px": res})  # fmt: skip
     table = Table(title=f"sync needed for Δd <= {max_uncertainty:g} m at {speed:g} m/s ({r.name})")
     table.add_column("camera pair")
+    table.add_column("pixels")
     table.add_column("max sync error (ms)", justify="right")
     table.add_column("limited by")
     table.add_column("mean Δd there (m, 95% CI)", justify="right")
@@ -176,10 +199,17 @@ def design_cmd(
         best = min(row["answers"], key=lambda a: a["max_sync_error_ms"])
         ms = f"{row['required_sync_ms']:.3f}" + ("" if row["bounded"] else f" (>= {max_sync_ms:g}: any)")
         lo, hi = best["mean_ci_m"]
+        px = row["resolution_px"]
         table.add_row(
-            " - ".join(row["pair"]), ms, best["statistic"], f"{best['mean_m']:.4f} [{lo:.4f}, {hi:.4f}]"
-        )
+            " - ".join(row["pair"]), px[0] if px[0] == px[1] else " / ".join(px), ms, best["statistic"],
+            f"{best['mean_m']:.4f} [{lo:.4f}, {hi:.4f}]",
+        )  # fmt: skip
     console.print(table)
+    console.print(
+        f"{samples} pixel pairs sampled per estimate from each camera's own pixels; Δd depends on the resolution, "
+        "so a camera with other pixels needs its own answer",
+        highlight=False,
+    )
     if json_out is not None:
         payload = {"rig": str(rig), "speed_m_s": speed, "max_uncertainty_m": max_uncertainty,
                    "percentile": percentile, "depth_range_m": rng, "pairs": rows}  # fmt: skip
@@ -204,14 +234,21 @@ def from_timestamps_cmd(
     depth_min: float = typer.Option(0.5, help="nearest depth that counts, metres"),
     depth_max: float = typer.Option(80.0, help="farthest depth that counts, metres (0: unlimited)"),
     precision: float = typer.Option(0.05, help="relative half-width of the 95% interval of each mean Δd"),
-    scale: float = typer.Option(1.0, help="evaluate the cameras at this resolution factor (faster below 1)"),
+    resolution_scale: float = typer.Option(
+        1.0,
+        "--resolution-scale",
+        help="evaluate Δd with each camera's image scaled by this factor (1, the default: the rig's own "
+        "pixels). Δd is a mean over pixel pairs, so it changes with the resolution: below 1 answers for a coarser "
+        "camera, not faster for the same one",
+    ),
     seed: int = typer.Option(0, help="random seed"),
     json_out: Path | None = typer.Option(None, "--json", help="also write the report as JSON"),
     force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
     """Each sensor pair's sync-error distribution from capture-time logs, and the depth uncertainty it causes:
     for camera pairs the mean Δd (eq. 5.2) at the mean and the 95th-percentile |Δt|; for pairs with a lidar or
-    an IMU, how far an object at --speed moves in that time."""
+    an IMU, how far an object at --speed moves in that time. Δd is sampled from the cameras' own pixels (shown in
+    the table) with a 95 % interval of relative half-width --precision."""
     from rich.console import Console
     from rich.table import Table
 
@@ -220,26 +257,26 @@ def from_timestamps_cmd(
     from teleview.sync.fromlogs import analyse_logs
     from teleview.sync.timestamps import TimestampError
 
-    _finite(speed=speed, precision=precision, scale=scale)
+    _finite(speed=speed, precision=precision, resolution_scale=resolution_scale)
     if not 0 <= speed <= 1e3:
         fail(f"--speed must be 0 to 1000 m/s, got {speed}")
     if not 0 < precision < 1:
         fail(f"--precision must be between 0 and 1 (a relative half-width), got {precision}")
-    if not 0 < scale <= 4:
-        fail(f"--scale must be in (0, 4], got {scale}")
+    if not 0 < resolution_scale <= 4:
+        fail(f"--resolution-scale must be in (0, 4], got {resolution_scale}")
     if json_out is not None:
         check_output(json_out, force=force, inputs=[path, rig], option="--json")
     try:
         report = analyse_logs(
             path, speed_m_s=speed, rig_path=rig,
             streams=[s.strip() for s in streams.split(",")] if streams else None,
-            depth_range_m=_depth_range(depth_min, depth_max), rel_half_width=precision, scale=scale, seed=seed,
+            depth_range_m=_depth_range(depth_min, depth_max), rel_half_width=precision, scale=resolution_scale, seed=seed,
         )  # fmt: skip
     except (TimestampError, RigError, FileNotFoundError) as exc:
         fail(str(exc))
     console = Console(width=max(Console().width, 110))
     table = Table(title=f"sync errors in {path.name}; geometry: {report['geometry']}; v = {speed:g} m/s")
-    for col in ("pair", "frames", "mean Δt ms", "sd ms", "p95 |Δt| ms", "max |Δt| ms", "at mean |Δt|",
+    for col in ("pair", "pixels", "frames", "mean Δt ms", "sd ms", "p95 |Δt| ms", "max |Δt| ms", "at mean |Δt|",
                 "at p95 |Δt|"):  # fmt: skip
         table.add_column(col, justify="left" if col == "pair" else "right")
     for row in report["pairs"]:
@@ -251,7 +288,9 @@ def from_timestamps_cmd(
         else:
             e1 = f"moves {eff['at_mean_abs_m']:.4f} m"
             e2 = f"moves {eff['at_p95_abs_m']:.4f} m"
-        table.add_row(" - ".join(row["sensors"]), str(s["frames"]), f"{s['mean_ms']:+.3f}", f"{s['std_ms']:.3f}",
+        px = eff.get("resolution_px", ["", ""])
+        table.add_row(" - ".join(row["sensors"]), px[0] if px[0] == px[1] else " / ".join(px), str(s["frames"]),
+                      f"{s['mean_ms']:+.3f}", f"{s['std_ms']:.3f}",
                       f"{s['p95_abs_ms']:.3f}", f"{s['max_abs_ms']:.3f}", e1, e2)  # fmt: skip
     console.print(table)
     if json_out is not None:

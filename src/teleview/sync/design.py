@@ -122,8 +122,13 @@ def required_sync(
     rel_tol: float = 0.005,
     samples: int = 20000,
     seed: int = 0,
+    on_step: Callable[[int, float], None] | None = None,
 ) -> SyncRequirement:
-    """Largest Δt (s) with mean Δd (or its ``percentile``, 0-100) <= ``max_uncertainty_m`` at ``speed_m_s``."""
+    """Largest Δt (s) with mean Δd (or its ``percentile``, 0-100) <= ``max_uncertainty_m`` at ``speed_m_s``.
+
+    The pixel pairs are drawn from each camera's own pixel grid (the rig's resolution), so the answer is for the
+    rig as it is, up to the sampling error its interval states. ``on_step(evaluations, sync_error_s)`` is called
+    after each sample (progress: a rig's pair can take minutes when few pairs count)."""
     check_speed(speed_m_s)
     if not max_uncertainty_m > 0:
         raise ValueError(f"max_uncertainty_m must be > 0 metres, got {max_uncertainty_m}")
@@ -139,16 +144,16 @@ def required_sync(
     if lt["line_time_a_s"] == 0 and lt["line_time_b_s"] == 0:
         return _required_sync_nested(
             sa, sb, speed_m_s, max_uncertainty_m, statistic, percentile, depth_range_m, max_sync_error_s,
-            rel_tol, samples, seed,
+            rel_tol, samples, seed, on_step,
         )  # fmt: skip
     return _required_sync_bisect(
         sa, sb, speed_m_s, max_uncertainty_m, statistic, percentile, depth_range_m, lt, max_sync_error_s,
-        rel_tol, samples, seed,
+        rel_tol, samples, seed, on_step,
     )  # fmt: skip
 
 
 def _required_sync_nested(
-    sa, sb, v, limit, statistic, percentile, depth_range_m, max_dt, rel_tol, samples, seed
+    sa, sb, v, limit, statistic, percentile, depth_range_m, max_dt, rel_tol, samples, seed, on_step=None
 ):
     """Global shutter: the pairs that count at a reach s are nested in s, so one sample of pairs at a reach
     above the answer (with each pair's |m|² and sin²θ) gives the statistic at every smaller reach. Resample
@@ -180,6 +185,8 @@ def _required_sync_nested(
             da, ka, db, kb, w, s_hi, zmin, zmax, int(samples), 200_000_000, int(seeds[stage])
         )
         evals += 1
+        if on_step is not None:
+            on_step(evals, s_hi / v if v > 0 else 0.0)
         if stat(values(s_hi, m2, sin2)) <= limit:
             if s_hi >= s_top:
                 answer, bounded = s_top, False
@@ -209,7 +216,7 @@ def _required_sync_nested(
 
 
 def _required_sync_bisect(
-    sa, sb, v, limit, statistic, percentile, depth_range_m, lt, max_dt, rel_tol, samples, seed
+    sa, sb, v, limit, statistic, percentile, depth_range_m, lt, max_dt, rel_tol, samples, seed, on_step=None
 ):
     """Rolling shutter: the reach differs per row pair, so every step resamples (same seed)."""
     evals = 0
@@ -224,6 +231,8 @@ def _required_sync_bisect(
             )
             value = r.mean_m if percentile is None else r.percentile_m(percentile)
             cache[dt] = (value, r)
+            if on_step is not None:
+                on_step(evals, dt)
         return cache[dt]
 
     def result(dt, bounded):

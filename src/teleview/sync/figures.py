@@ -260,6 +260,39 @@ def plot_figures(
     return written
 
 
+def discretisation(
+    setup: FigureSetup = FigureSetup(), speed_m_s: float = 2.8, sync_error_ms: float = 25.0
+) -> list:
+    """How much the answer owes to the pixel grid: the exact mean Δd at ``speed_m_s`` and ``sync_error_ms`` for the
+    parallel and the converged pair at the setup's resolution and at half of it (same field of view). Eq. 5.2 is a
+    mean over pixel pairs, so it changes with the resolution; the difference between the two is the
+    discretisation error's order at the coarser grid, and at least says how settled the figure is."""
+    from dataclasses import replace
+
+    rows = []
+    for label, phi in (("parallel", 0.0), ("converged", setup.converged_deg)):
+        means = {}
+        for w, h in ((setup.width, setup.height), (setup.width // 2, setup.height // 2)):
+            a, b = replace(setup, width=w, height=h).pair(phi)
+            means[(w, h)] = mean_depth_uncertainty(
+                a, b, speed_m_s, sync_error_ms * 1e-3, depth_range_m=setup.depth_range_m
+            ).mean_m
+        (full, fm), (half, hm) = means.items()
+        rows.append(
+            {
+                "arrangement": label,
+                "speed_m_s": speed_m_s,
+                "sync_error_ms": sync_error_ms,
+                "resolution": f"{full[0]}x{full[1]}",
+                "mean_uncertainty_m": fm,
+                "half_resolution": f"{half[0]}x{half[1]}",
+                "half_resolution_mean_m": hm,
+                "relative_change": (hm - fm) / fm if fm else float("nan"),
+            }
+        )
+    return rows
+
+
 def reproduce(out_dir: str | Path, setup: FigureSetup = FigureSetup(), progress: bool = True) -> dict:
     """Run the experiments with a progress bar and write CSV, PNG and SVG into ``out_dir``."""
     out = Path(out_dir)
@@ -275,4 +308,15 @@ def reproduce(out_dir: str | Path, setup: FigureSetup = FigureSetup(), progress:
             tables = run_experiments(setup, step=lambda label: bar.update(task, advance=1, description=label))
     else:
         tables = run_experiments(setup)
-    return {"csv": write_tables(tables, out), "plots": plot_figures(tables, out, setup), "tables": tables}
+    disc = discretisation(setup)
+    path = out / "discretisation.csv"
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(disc[0]))
+        w.writeheader()
+        w.writerows(disc)
+    return {
+        "csv": [*write_tables(tables, out), path],
+        "plots": plot_figures(tables, out, setup),
+        "tables": tables,
+        "discretisation": disc,
+    }

@@ -77,7 +77,10 @@ def analyse_logs(
     scale: float = 1.0,
     seed: int = 0,
 ) -> dict:
-    """Report (a JSON-ready dict) for a KITTI raw drive folder or a teleview MCAP recording."""
+    """Report (a JSON-ready dict) for a KITTI raw drive folder or a teleview MCAP recording.
+
+    ``scale`` evaluates Δd with each camera's image scaled by that factor (1: the rig's own pixels); Δd is a mean
+    over pixel pairs and changes with the resolution, so the report names the pixels used (``resolution_px``)."""
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such timestamp folder or MCAP file")
@@ -114,7 +117,8 @@ def analyse_logs(
             ca, cb = rig.camera(a), rig.camera(b)
             if scale != 1.0:
                 ca, cb = ca.scaled(scale), cb.scaled(scale)
-            eff = {"kind": "depth_uncertainty", "depth_range_m": depth_range_m}
+            eff = {"kind": "depth_uncertainty", "depth_range_m": depth_range_m, "resolution_scale": scale,
+                   "resolution_px": [f"{c.width}x{c.height}" for c in (ca, cb)]}  # fmt: skip
             for key, dt_ms in (("at_mean_abs", s["mean_abs_ms"]), ("at_p95_abs", s["p95_abs_ms"])):
                 r = sample_depth_uncertainty(
                     ca, cb, speed_m_s, dt_ms * 1e-3, depth_range_m=depth_range_m,
