@@ -442,3 +442,55 @@ def test_the_console_command_refuses_foreign_hosts_and_serves_the_allowed_one():
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+@pytest.mark.parametrize("command", ["console", "immersive", "demo"])
+def test_a_busy_port_is_one_line_and_leaves_nothing_running(command):
+    """The port is taken (by this test): exit 2, one line naming the address, no traceback, no site process left
+    behind (the demo checks the port before it starts its site)."""
+    import socket
+    import subprocess
+    import sys
+
+    import psutil
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        proc = subprocess.run(
+            [sys.executable, "-m", "teleview.cli.main", command, "--port", str(port), "--duration", "5"],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "--port" in lines[0], proc.stderr
+    left = [p for p in psutil.process_iter(["cmdline"]) if "node site" in " ".join(p.info["cmdline"] or [])]
+    assert not left
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["console", "--port", "70000"], "--port"),
+        (["immersive", "--port", "-3"], "--port"),
+        (["demo", "--port", "65536"], "--port"),
+        (["console", "--duration", "nan"], "--duration"),
+        (["demo", "--duration", "inf"], "--duration"),
+        (["immersive", "--duration", "nan"], "--duration"),
+        (["console", "--view-rate", "-5"], "--view-rate"),
+        (["console", "--host", "no-such-host.invalid", "--port", "0", "--duration", "1"], "cannot listen"),
+    ],
+)
+def test_server_options_out_of_range_are_one_line(args, needle):
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "teleview.cli.main", *args], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr, proc.stderr

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.errors import fail
+from teleview.cli.errors import fail, require_finite
 
 
 def register(app: typer.Typer) -> None:
@@ -29,7 +29,7 @@ def console(
         "sim", "--source", "-s", help="What to show: sim, kitti:PATH, a .mcap recording, gst:<description>."
     ),
     host: str = typer.Option("127.0.0.1", help="Bind address. Anything but loopback requires a token."),
-    port: int = typer.Option(8080, help="TCP port (0 = any free port)."),
+    port: int = typer.Option(8080, min=0, max=65535, help="TCP port (0 = any free port)."),
     token: str = typer.Option(
         None, help="Access token for non-loopback binds (default: generated and printed)."
     ),
@@ -37,11 +37,12 @@ def console(
     view_rate_hz: float = typer.Option(
         0.0,
         "--view-rate",
+        min=0.0,
         help="At most this many derived views per second (0: one for each new frame of the first camera, "
         "as fast as they can be made).",
     ),
     duration_s: float = typer.Option(
-        0.0, "--duration", help="Stop after this many seconds (0 = until Ctrl-C)."
+        0.0, "--duration", min=0.0, help="Stop after this many seconds (0 = until Ctrl-C)."
     ),
     headless: bool = typer.Option(
         False, "--headless", help="No server: run the pipeline, write views and timing JSON."
@@ -60,6 +61,7 @@ def console(
     from teleview.cli.sources_cmd import _open
     from teleview.console.run import run_headless, serve
 
+    require_finite(view_rate=view_rate_hz, duration=duration_s)
     if headless:
         from teleview.cli.errors import spec_inputs
         from teleview.files import check_output

@@ -37,14 +37,14 @@ def demo(
         False, "--rerun-spawn", help="Live: also log to a spawned Rerun viewer."
     ),
     duration_s: float = typer.Option(
-        0.0, "--duration", help="Live: stop after this many seconds (0 = until Ctrl-C)."
+        0.0, "--duration", min=0.0, help="Live: stop after this many seconds (0 = until Ctrl-C)."
     ),
     host: str = typer.Option(
         "127.0.0.1",
         help="Live: console bind address (anything but loopback needs a token). The simulated site and the "
         "display it sends to talk over loopback only, whatever this says.",
     ),
-    port: int = typer.Option(8080, help="Live: console port."),
+    port: int = typer.Option(8080, min=0, max=65535, help="Live: console port."),
     token: str = typer.Option(
         None, help="Live: console access token (default: generated for non-loopback binds)."
     ),
@@ -52,6 +52,9 @@ def demo(
 ) -> None:
     """Run the simulated mine drift: two cameras and a 64-beam lidar, with the boom that occludes camera A."""
     from teleview.cli import demo_run
+    from teleview.cli.errors import require_finite
+
+    require_finite(duration=duration_s)
 
     if headless:
         from teleview.files import check_output

@@ -146,7 +146,10 @@ def run_live(
     from rich.table import Table
 
     from teleview.console.run import serve
+    from teleview.console.server import check_can_listen
     from teleview.sim import SimSource
+
+    check_can_listen(host, port)  # before the site starts: a busy port is said at once
 
     console = Console()
     first = not kernels_cached()

@@ -11,6 +11,7 @@ range) are one line too.
 from __future__ import annotations
 
 import errno
+import math
 import re
 import sys
 from typing import NoReturn
@@ -26,6 +27,7 @@ __all__ = [
     "fail",
     "is_user_error",
     "one_line",
+    "require_finite",
     "spec_inputs",
     "warn",
 ]
@@ -56,6 +58,7 @@ USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("teleview.qoe.plan", "StudyError"),
     ("teleview.immersive.session", "SessionError"),
     ("teleview.console.immersive_app", "PlanMismatch"),
+    ("teleview.console.server", "ListenError"),
     ("teleview.cli.demo_transport", "SiteError"),
 )
 
@@ -102,6 +105,14 @@ def fail(message: str) -> NoReturn:
     """Print ``error: message`` as one line on stderr and exit with code 2 (a user error)."""
     typer.echo(f"error: {one_line(message)}", err=True)
     raise typer.Exit(2)
+
+
+def require_finite(**options: float) -> None:
+    """Fail (one line, exit 2) naming the first option whose value is NaN or infinite (``view_rate=...`` is
+    ``--view-rate``); click's ranges let NaN through."""
+    for name, value in options.items():
+        if value is not None and not math.isfinite(value):
+            fail(f"--{name.replace('_', '-')} must be a finite number, got {value}")
 
 
 def warn(message: str) -> None:

@@ -23,7 +23,7 @@ def register(app: typer.Typer) -> None:
 
 def immersive(
     host: str = typer.Option("127.0.0.1", help="Bind address. Anything but loopback requires a token."),
-    port: int = typer.Option(8090, help="TCP port (0 = any free port)."),
+    port: int = typer.Option(8090, min=0, max=65535, help="TCP port (0 = any free port)."),
     token: str = typer.Option(
         None, help="Access token for non-loopback binds (default: generated and printed)."
     ),
@@ -36,14 +36,17 @@ def immersive(
         20.0, "--rate", min=1.0, max=240.0, help="Camera frame rate of the simulated pairs, Hz."
     ),
     duration_s: float = typer.Option(
-        0.0, "--duration", help="Stop after this many seconds (0 = until Ctrl-C)."
+        0.0, "--duration", min=0.0, help="Stop after this many seconds (0 = until Ctrl-C)."
     ),
 ) -> None:
     """Drive a toy vehicle to touch targets, seen through an overhead or a ground stereo pair (63 mm baseline)
     painted on per-eye projection spheres, with the A1 target indicator, A2 grid map or A3 XYZ distance drawn
     stereo-correctly. Opens as a desktop preview (side by side or anaglyph) when no headset is present.
     Keys W A S D or arrows (or a gamepad) drive; the vehicle stops when the page goes quiet for 500 ms."""
+    from teleview.cli.errors import require_finite
     from teleview.console.immersive_app import make_immersive, serve_immersive
+
+    require_finite(duration=duration_s)
     from teleview.console.security import is_loopback, make_token
 
     if not is_loopback(host) and not token:
@@ -75,7 +78,7 @@ def qoe_run(
     out: Path = typer.Option(Path("data.csv"), "--out", "-o", help="long data table to append to"),
     attempt_limit_s: float = typer.Option(120.0, "--limit", min=5.0, help="seconds per attempt at most"),
     host: str = typer.Option("127.0.0.1", help="Bind address. Anything but loopback requires a token."),
-    port: int = typer.Option(8090, help="TCP port."),
+    port: int = typer.Option(8090, min=0, max=65535, help="TCP port."),
     token: str = typer.Option(None, help="Access token for non-loopback binds (default: generated)."),
     allow_host: list[str] = allow_host_option(),
     seed: int = typer.Option(0, help="Seed of the target layout."),

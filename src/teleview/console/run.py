@@ -27,7 +27,13 @@ def run_server(server: ConsoleServer, duration_s: float = 0.0, on_url=print, on_
     its final stats. ``on_url(url)`` once it listens, ``on_tick(snapshot)`` four times a second."""
 
     async def main() -> dict:
-        url = await server.start()
+        try:
+            url = await server.start()
+        except (
+            BaseException
+        ):  # cannot listen: the source (a site process, a camera) is let go, not left running
+            await asyncio.get_running_loop().run_in_executor(None, server.engine.stop)
+            raise
         on_url(url)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()

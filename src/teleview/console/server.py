@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import errno
 import json
 import logging
 import secrets
@@ -64,9 +65,38 @@ UPGRADE_S = 15.0
 #: a page back on the full tier that falls behind again within this many seconds counts as a failed try
 TIER_PROBATION_S = 30.0
 
-__all__ = ["ConsoleServer"]
+__all__ = ["ConsoleServer", "ListenError", "check_can_listen"]
+
+
+class ListenError(ValueError):
+    """The server cannot listen where it was asked to (the port in use, an address this machine does not have)."""
+
 
 _RUNNING: weakref.WeakSet = weakref.WeakSet()
+
+
+def check_can_listen(host: str, port: int) -> None:
+    """Raise :class:`ListenError` now when ``host``:``port`` cannot be listened on (before slow start-up work)."""
+    import socket
+
+    if port == 0:
+        return
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        family, _, _, _, addr = infos[0]
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(addr)
+    except OSError as exc:
+        raise _listen_error(host, port, exc) from None
+
+
+def _listen_error(host: str, port: int, exc: OSError) -> ListenError:
+    busy = exc.errno == errno.EADDRINUSE
+    return ListenError(
+        f"cannot listen on {host}:{port}: {exc.strerror or exc}"
+        + (" (another program uses the port: pass --port)" if busy else "")
+    )
 
 
 class _OneLineHttpErrors(logging.Filter):
@@ -537,7 +567,11 @@ class ConsoleServer:
         self._runner = web.AppRunner(self.app, access_log=None)
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port)
-        await site.start()
+        try:
+            await site.start()
+        except OSError as exc:
+            await self._runner.cleanup()
+            raise _listen_error(self.host, self.port, exc) from None
         if self.port == 0:
             self.port = self._runner.addresses[0][1]
         self.policy.port = self.port
