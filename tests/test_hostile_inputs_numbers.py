@@ -166,7 +166,7 @@ def test_study_measure_range_that_is_not_a_number_is_one_line(tmp_path):
         (["sync", "figure", "--out", "figs", "--width", "100000"], "--width"),
         (["sync", "optimise", "--baselines", "0,-1"], "--baselines"),
         (["sync", "optimise", "--min-overlap", "inf"], "--min-overlap"),
-        (["sync", "from-timestamps", ".", "--scale", "1e9"], "--scale"),
+        (["sync", "from-timestamps", ".", "--resolution-scale", "1e9"], "--resolution-scale"),
         (["record", SIM, "--out", "x.mcap", "--jpeg-quality", "1000"], "--jpeg-quality"),
     ],  # fmt: skip
 )
