@@ -216,3 +216,13 @@ def test_transport_cli_refuses_a_bad_topology_before_starting(argv, tmp_path):
     assert r.exit_code == 2
     out = r.output + (r.stderr if r.stderr_bytes is not None else "")
     assert f"bad.toml:{line_of(bad, 'port = 6002', 2)}: " in out and "already used" in out
+
+
+@pytest.mark.parametrize(
+    "spec", ["pattern:100000x100000@25", "pattern:320x240@1000", "pattern:321x240@25", "pattern:8x8"]
+)
+def test_transport_topology_pattern_sizes_checked_before_anything_starts(spec):
+    """The pattern camera's size and rate are checked with the topology (file and line named), not when the
+    camera node is already running."""
+    msg = fails(GOOD.replace("pattern:320x240@25", spec), "t.toml:", "16 to 16384 pixels", spec)
+    assert "source" in msg

@@ -105,15 +105,31 @@ def read_barcode(img: np.ndarray) -> int:
     return value
 
 
-def parse_pattern_spec(spec: str, cameras, duration_s: float | None = None) -> PatternSource:
-    """``pattern:WxH@FPS`` (e.g. ``pattern:1280x720@25``; ``pattern`` alone is 640x480@25) as a PatternSource."""
+def pattern_size(spec: str) -> tuple[int, int, float]:
+    """(width, height, fps) of ``pattern:WxH@FPS`` (``pattern`` alone is 640x480@25); ValueError when malformed or
+    out of range (sides even, 16 to MAX_IMAGE_SIDE_PX pixels; fps in (0, 240])."""
     import re
+
+    from teleview.rig.model import MAX_IMAGE_SIDE_PX
 
     m = re.fullmatch(r"pattern(?::(\d+)x(\d+)(?:@([0-9.]+))?)?", spec.strip())
     if m is None:
         raise ValueError(f"source {spec!r}: expected 'pattern:WIDTHxHEIGHT@FPS', e.g. 'pattern:1280x720@25'")
     w, h = int(m.group(1) or 640), int(m.group(2) or 480)
     fps = float(m.group(3) or 25)
-    if w < 16 or h < 16 or w % 2 or h % 2 or not (0 < fps <= 240):
-        raise ValueError(f"source {spec!r}: size must be even and >= 16 pixels, fps in (0, 240]")
+    if (
+        not (16 <= w <= MAX_IMAGE_SIDE_PX and 16 <= h <= MAX_IMAGE_SIDE_PX)
+        or w % 2
+        or h % 2
+        or not (0 < fps <= 240)
+    ):
+        raise ValueError(
+            f"source {spec!r}: sides must be even, 16 to {MAX_IMAGE_SIDE_PX} pixels, and fps in (0, 240]"
+        )
+    return w, h, fps
+
+
+def parse_pattern_spec(spec: str, cameras, duration_s: float | None = None) -> PatternSource:
+    """``pattern:WxH@FPS`` (e.g. ``pattern:1280x720@25``; ``pattern`` alone is 640x480@25) as a PatternSource."""
+    w, h, fps = pattern_size(spec)
     return PatternSource(list(cameras), w, h, fps, duration_s=duration_s)

@@ -58,6 +58,7 @@ from pathlib import Path
 
 from teleview.files import FileError, read_text
 
+from .pattern import pattern_size
 from .pipelines import DECODERS, ENCODERS, Codec, Link
 
 __all__ = [
@@ -332,6 +333,11 @@ def parse_topology(text: str, path: str = "<string>", *, check_installed: bool =
                     key + ("source",),
                     f"camera node {nname!r}: source must be a source spec string, e.g. 'pattern:1280x720@25'",
                 )
+            if source.strip().startswith("pattern"):
+                try:
+                    pattern_size(source)
+                except ValueError as exc:
+                    c.fail(key + ("source",), f"camera node {nname!r}: {exc}")
             cl = nd.get("cameras")
             if not isinstance(cl, list) or not cl or not all(isinstance(x, str) for x in cl):
                 c.fail(
