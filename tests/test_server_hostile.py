@@ -494,3 +494,58 @@ def test_server_options_out_of_range_are_one_line(args, needle):
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_any_text_is_a_control_message_or_a_control_error():
+    """Property (hypothesis): whatever text a page sends, each parser returns a validated message or raises its own
+    error class; never anything else (a RecursionError, a ValueError from int(), a KeyError...)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from teleview.console.protocol import ControlError, parse_ack, parse_control
+    from teleview.immersive.control import TaskControlError, parse_task_control
+
+    scalars = st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20)
+    values = st.recursive(
+        scalars,
+        lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+        max_leaves=20,
+    )
+    types = st.sampled_from(
+        [
+            "toggle",
+            "novel_pose",
+            "ping",
+            "latency_report",
+            "take_control",
+            "drive",
+            "viewpoint",
+            "augmentation",
+            "presented",
+            "study",
+            "answers",
+            "report",
+            "ack",
+        ]
+    )
+    messages = st.builds(
+        lambda t, body: json.dumps({"type": t, **body}),
+        types,
+        st.dictionaries(st.text(max_size=12), values, max_size=5),
+    )
+    texts = messages | st.text(max_size=300) | st.binary(max_size=300).map(lambda b: b.decode("latin-1"))
+
+    @settings(max_examples=600, deadline=None)
+    @given(texts)
+    def check(text):
+        parse_ack(text)
+        try:
+            parse_control(text, {"lidar_points"}, {"novel_behind"})
+        except ControlError as exc:
+            assert len(str(exc)) < 400
+        try:
+            parse_task_control(text)
+        except TaskControlError as exc:
+            assert len(str(exc)) < 400
+
+    check()
