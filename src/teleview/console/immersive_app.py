@@ -42,10 +42,18 @@ __all__ = [
 STATIC = (Path(__file__).parent / "static" / "immersive").resolve()
 
 
+#: the copy of three.js the package carries (three.js r170, MIT: vendor/three.LICENSE beside it)
+VENDORED_THREE_MODULE = STATIC / "vendor" / "three.module.js"
+
+
 def _three_module() -> Path:
+    """three.js: from ``$TELEVIEW_NODE_MODULES`` when set; else a repository checkout's ``node_modules`` (``make
+    node``) when it has one; else the copy inside the installed package."""
     env = os.environ.get("TELEVIEW_NODE_MODULES")
-    root = Path(env) if env else Path(__file__).resolve().parents[3] / "node_modules"
-    return root / "three" / "build" / "three.module.js"
+    if env:
+        return Path(env) / "three" / "build" / "three.module.js"
+    checkout = Path(__file__).resolve().parents[3] / "node_modules" / "three" / "build" / "three.module.js"
+    return checkout if checkout.is_file() else VENDORED_THREE_MODULE
 
 
 THREE_MODULE = _three_module()
