@@ -143,3 +143,23 @@ def test_cli_record_video_h264_then_info(tmp_path):
         timeout=120,
     )
     assert proc.returncode == 2 and "--video h264 only" in proc.stderr
+
+
+def test_recording_colour_conversion_is_bt601_limited_range_and_beats_picked_chroma():
+    from teleview.transport.h264_decoder import i420_to_rgb_linear, rgb_to_i420
+
+    # BT.601 limited range (ITU-R BT.601): white is Y 235, black Y 16, grey chroma 128
+    flat = rgb_to_i420(np.full((4, 8, 3), 255, np.uint8))
+    assert (flat[:4] == 235).all() and (flat[4:] == 128).all()
+    assert (rgb_to_i420(np.zeros((4, 8, 3), np.uint8))[:4] == 16).all()
+    # OpenCV's own I420 conversion of the same image agrees on flat colours (the same matrix)
+    colour = np.full((4, 8, 3), (200, 100, 50), np.uint8)
+    assert np.abs(rgb_to_i420(colour).astype(int) - cv2.cvtColor(colour, cv2.COLOR_RGB2YUV_I420)).max() <= 1
+    assert np.abs(i420_to_rgb_linear(rgb_to_i420(colour), 8, 4).astype(int) - colour).max() <= 1
+    frame = next(s for s in open_source(SIM) if isinstance(s, Frame)).image
+    h, w = frame.shape[:2]
+    ours = cv2.PSNR(frame, i420_to_rgb_linear(rgb_to_i420(frame), w, h))
+    opencv = cv2.PSNR(
+        frame, cv2.cvtColor(cv2.cvtColor(frame, cv2.COLOR_RGB2YUV_I420), cv2.COLOR_YUV2RGB_I420)
+    )
+    assert ours > opencv + 0.5

@@ -99,6 +99,10 @@ def video_topic(camera: str) -> str:
     return f"/{camera}/video"
 
 
+#: the metadata record written before each H.264 stream: camera, start_ns and the images' width and height
+VIDEO_METADATA = "teleview.video"
+
+
 def video_size(width: int, height: int) -> tuple[int, int]:
     """The size an image is coded at in an H.264 recording: the width rounded up to a multiple of 8, the height to
     an even number (the padding repeats the last column and row; replay crops it off)."""
@@ -267,7 +271,9 @@ class McapWriter:
     per camera, made by ``video_encoder(width, height, fps)`` (an object whose ``encode(image, capture_ns)`` returns
     access units with ``data`` and ``capture_ns``, and ``close()``; :mod:`teleview.sources.video` builds one on the
     GStreamer encoder). An image is coded at :func:`video_size` (its last column and row repeated up to a width that
-    is a multiple of 8 and an even height); replay crops it back to the rig's size. ``compression`` of the
+    is a multiple of 8 and an even height); a ``teleview.video`` metadata record before each stream (a camera's
+    first frame, and each change of image size, which starts a new stream at a key frame) keeps the size the
+    replay crops back to. ``compression`` of the
     chunks that hold scans and small records (images are stored as they are encoded) is ``"zstd"``, ``"lz4"`` or ``""``. ``fsync=True`` also forces each sample to the disk (power
     loss), not only to the OS (a process crash). Use as a context manager or call :meth:`close`.
     """
@@ -540,6 +546,19 @@ class McapWriter:
                 ) from exc
             self._encoders[frame.camera] = (size, encoder)
             have = (size, encoder)
+            # the stream's image size before padding, ahead of its first message (replay crops to it)
+            meta = {
+                "camera": frame.camera,
+                "start_ns": str(frame.capture_ns),
+                "width": str(w),
+                "height": str(h),
+            }
+            offset = self._f.tell()
+            rec = _rec(_OP_METADATA, _s(VIDEO_METADATA) + _map(meta))
+            self._write(rec)
+            self._metadata_indexes.append(
+                _rec(_OP_METADATA_INDEX, struct.pack("<QQ", offset, len(rec)) + _s(VIDEO_METADATA))
+            )
         self._video_seqs.setdefault(frame.camera, []).append(frame.seq)
         self._write_units(frame.camera, have[1].encode(np.ascontiguousarray(img), frame.capture_ns))
 
@@ -843,8 +862,9 @@ class McapSource(Source):
     ``on_damage`` is called with each :class:`Damage` as it is found (for a warning in a live display).
     ``video_decoder()`` makes a decoder per camera for H.264 recordings (an object whose ``decode(data)`` returns the
     RGB image of one access unit, or ``None`` before the first key frame; :mod:`teleview.sources.video` builds one on
-    GStreamer, and ``teleview.sources.open_source`` passes it). A decoded image of the rig camera's
-    :func:`video_size` is cropped to the camera's size.
+    GStreamer, and ``teleview.sources.open_source`` passes it). A decoded image is cropped to the size the
+    ``teleview.video`` metadata record before its stream names (else the rig camera's size), when it is that
+    size's :func:`video_size`.
     """
 
     def __init__(
@@ -863,6 +883,7 @@ class McapSource(Source):
             raise McapError(f"{self.path}: no such MCAP file")
         self._video_decoder = video_decoder
         self._decoders: dict[str, object] = {}
+        self._video_sizes: dict[str, list[tuple[int, int, int]]] = {}  # camera -> (start_ns, width, height)
         self.realtime, self.speed = realtime, float(speed)
         self.reorder_window = max(1, int(reorder_window))
         self.on_damage = on_damage
@@ -1138,6 +1159,10 @@ class McapSource(Source):
                     self._metadata[name] = meta
                     if name == "teleview" and self._rig_text is None and "rig_toml" in meta:
                         self._rig_text = meta["rig_toml"]
+                    if name == VIDEO_METADATA:
+                        self._video_sizes.setdefault(meta.get("camera", ""), []).append(
+                            (int(meta["start_ns"]), int(meta["width"]), int(meta["height"]))
+                        )
                 elif op in (_OP_DATA_END, _OP_FOOTER):
                     return
             except (McapError, struct.error, UnicodeDecodeError) as exc:
@@ -1230,11 +1255,16 @@ class McapSource(Source):
         if img is None:  # before the stream's first key frame
             self._damage(offset, topic, f"message {seq}: H.264 before the first key frame; skipped")
             return None
+        sizes = [(w, h) for start, w, h in self._video_sizes.get(camera, []) if start <= t]
         spec = self.rig.cameras.get(camera)
-        if spec is not None:
+        if sizes:
+            w, h = sizes[-1]
+        elif spec is not None:
             w, h = spec.model.width, spec.model.height
-            if (img.shape[1], img.shape[0]) == video_size(w, h) != (w, h):
-                img = np.ascontiguousarray(img[:h, :w])
+        else:
+            w, h = img.shape[1], img.shape[0]
+        if (img.shape[1], img.shape[0]) == video_size(w, h) != (w, h):
+            img = np.ascontiguousarray(img[:h, :w])
         return Frame(img, camera, t, seq)
 
     def _decode_scan(self, data: bytes, lidar: str, seq: int, t: int) -> Scan:

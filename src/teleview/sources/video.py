@@ -11,8 +11,9 @@ from collections.abc import Callable
 
 __all__ = ["h264_encoder", "h264_decoder", "DEFAULT_QUANTIZER", "DEFAULT_PRESET", "KEY_INTERVAL_S"]
 
-#: x264's constant-quality setting for recordings (0-50, lower is better): measured in benchmarks/bench_recording.py
-#: to match the PSNR of JPEG quality 90 on the simulated cameras
+#: x264's constant-quality setting for recordings (0-50, lower is better). benchmarks/bench_recording.py: at 23 the
+#: PSNR equals JPEG quality 90's on the KITTI frames (29.7 dB both) and is 1.7 dB above it on the simulated cameras,
+#: whose recording is then 29 times smaller than the JPEG one
 DEFAULT_QUANTIZER = 23
 #: x264's speed preset for recordings
 DEFAULT_PRESET = "veryfast"
@@ -33,17 +34,39 @@ def h264_encoder(
         raise ValueError(f"H.264 quantizer must be 0 to 50, got {quantizer}")
 
     def make(width: int, height: int, fps: float):
-        return H264Encoder(
-            width,
-            height,
-            fps=fps,
-            key_interval=max(1, round(key_interval_s * fps)),
-            quantizer=int(quantizer),
-            speed_preset=speed_preset,
-            profile="high",
+        return _Recorder(
+            H264Encoder(
+                width,
+                height,
+                fps=fps,
+                key_interval=max(1, round(key_interval_s * fps)),
+                quantizer=int(quantizer),
+                speed_preset=speed_preset,
+                profile="high",
+            )
         )
 
     return make
+
+
+class _Recorder:
+    """The encoder with the matched colour conversion of :mod:`teleview.transport.h264_decoder` in front."""
+
+    def __init__(self, encoder) -> None:
+        self.encoder = encoder
+
+    def encode(self, image, capture_ns: int):
+        from teleview.transport.h264_decoder import rgb_to_i420
+
+        if self.encoder.i420:
+            image = rgb_to_i420(image)
+        return self.encoder.encode(image, capture_ns)
+
+    def pull(self, timeout_s: float = 1.0):
+        return self.encoder.pull(timeout_s)
+
+    def close(self) -> None:
+        self.encoder.close()
 
 
 def h264_decoder():

@@ -4,6 +4,11 @@ Access units in: Annex-B byte-stream H.264, one frame each, as a recording store
 no B-frames, SPS and PPS before every key frame). Images out: (H, W, 3) uint8 RGB, one per access unit, in order.
 The decoder joins at the first key frame (units before it give ``None``) and follows a change of image size at a
 key frame with new parameter sets.
+
+Colour: :func:`rgb_to_i420` and :func:`i420_to_rgb_linear` are one matched pair (BT.601, limited range, chroma
+averaged over each 2x2 block and interpolated back linearly), about 2 dB closer to the source on detailed images
+than OpenCV's I420 conversions, which pick and repeat chroma samples. A recording encodes with the first and the
+decoder converts BT.601 streams with the second.
 """
 
 from __future__ import annotations
@@ -14,7 +19,44 @@ import numpy as np
 
 from .gst import TransportError, init
 
-__all__ = ["H264Decoder"]
+__all__ = ["H264Decoder", "rgb_to_i420", "i420_to_rgb_linear"]
+
+# BT.601 limited range: (Y, Cb, Cr) = M @ (R, G, B) + (16, 128, 128), R, G, B in 0..255
+_YCC_FROM_RGB = np.array(
+    [[0.256788, 0.504129, 0.097906], [-0.148223, -0.290993, 0.439216], [0.439216, -0.367788, -0.071427]],
+    np.float32,
+)
+_RGB_FROM_YCC = np.linalg.inv(_YCC_FROM_RGB.astype(np.float64)).astype(np.float32)
+_YCC_OFFSET = np.array([16.0, 128.0, 128.0], np.float32)
+
+
+def rgb_to_i420(rgb: np.ndarray) -> np.ndarray:
+    """Packed I420 planes, ((H * 3 / 2), W) uint8, of an (H, W, 3) uint8 RGB image with even sides."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    ycc = cv2.transform(rgb.astype(np.float32), _YCC_FROM_RGB) + _YCC_OFFSET
+    out = np.empty((h * 3 // 2, w), np.uint8)
+    out[:h] = np.clip(np.rint(ycc[:, :, 0]), 0, 255)
+    chroma = cv2.resize(ycc[:, :, 1:], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    planes = out[h:].reshape(2, h // 2, w // 2)
+    planes[0] = np.clip(np.rint(chroma[:, :, 0]), 0, 255)
+    planes[1] = np.clip(np.rint(chroma[:, :, 1]), 0, 255)
+    return out
+
+
+def i420_to_rgb_linear(yuv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from packed I420 planes ((H' * 3 / 2), W'), H' and W' the size rounded up to even."""
+    import cv2
+
+    eh, ew = yuv.shape[0] * 2 // 3, yuv.shape[1]
+    planes = yuv[eh:].reshape(2, eh // 2, ew // 2)
+    chroma = np.dstack([planes[0], planes[1]]).astype(np.float32)
+    ycc = np.empty((eh, ew, 3), np.float32)
+    ycc[:, :, 0] = yuv[:eh]
+    ycc[:, :, 1:] = cv2.resize(chroma, (ew, eh), interpolation=cv2.INTER_LINEAR)
+    rgb = cv2.transform(ycc - _YCC_OFFSET, _RGB_FROM_YCC)
+    return np.clip(np.rint(rgb[:height, :width]), 0, 255).astype(np.uint8)
 
 
 class H264Decoder:
@@ -79,7 +121,7 @@ class H264Decoder:
     def _image(self, sample) -> np.ndarray:
         from gi.repository import GstVideo
 
-        from .display_node import i420_to_rgb
+        from .display_node import _packed_i420, i420_to_rgb
 
         caps = sample.get_caps()
         key = caps.to_string()
@@ -94,7 +136,9 @@ class H264Decoder:
         if not ok:  # pragma: no cover - a decoded buffer always maps
             raise TransportError("cannot read a decoded frame")
         try:
-            return i420_to_rgb(bytes(info.data), w, h, strides, offsets, bt709=bt709)
+            if bt709:
+                return i420_to_rgb(bytes(info.data), w, h, strides, offsets, bt709=True)
+            return i420_to_rgb_linear(_packed_i420(bytes(info.data), w, h, strides, offsets), w, h)
         finally:
             buf.unmap(info)
 

@@ -50,8 +50,9 @@ class H264Encoder:
         Gst = init()
         if quantizer is not None and not 0 <= int(quantizer) <= 50:
             raise TransportError(f"H.264 quantizer must be 0 to 50, got {quantizer}")
+        # in constant-quality mode x264enc takes bitrate as the rate cap (VBV): set far above what the quality needs
         rate = (
-            f"pass=qual quantizer={int(quantizer)}"
+            f"pass=qual quantizer={int(quantizer)} bitrate=1000000"
             if quantizer is not None
             else f"bitrate={int(bitrate_kbit_s)}"
         )
@@ -107,18 +108,23 @@ class H264Encoder:
 
     def push(self, image: np.ndarray, capture_ns: int) -> None:
         """Hand one frame to the encoder, which encodes it in its own thread; :meth:`pull` collects the result.
-        Pushing several encoders first and then pulling each encodes them side by side."""
+        Pushing several encoders first and then pulling each encodes them side by side. ``image`` is RGB, or (when
+        the width is a multiple of 8) packed I420 planes, ((H * 3 / 2), W) uint8, BT.601 limited range."""
         Gst = self._gst
         img = np.asarray(image)
-        if img.shape != (self.height, self.width, 3) or img.dtype != np.uint8:
+        if self.i420 and img.shape == (self.height * 3 // 2, self.width) and img.dtype == np.uint8:
+            # I420 planes made by the caller (BT.601, limited range)
+            data = np.ascontiguousarray(img).tobytes()
+        elif img.shape != (self.height, self.width, 3) or img.dtype != np.uint8:
             raise TransportError(
                 f"encoder expects ({self.height}, {self.width}, 3) uint8, got {img.shape} {img.dtype}"
             )
-        data = (
-            cv2.cvtColor(img, cv2.COLOR_RGB2YUV_I420).tobytes()
-            if self.i420
-            else np.ascontiguousarray(img).tobytes()
-        )
+        else:
+            data = (
+                cv2.cvtColor(img, cv2.COLOR_RGB2YUV_I420).tobytes()
+                if self.i420
+                else np.ascontiguousarray(img).tobytes()
+            )
         with self._lock:
             pts = self._count * self._frame_ns
             self._count += 1
