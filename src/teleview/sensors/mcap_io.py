@@ -1160,9 +1160,14 @@ class McapSource(Source):
                     if name == "teleview" and self._rig_text is None and "rig_toml" in meta:
                         self._rig_text = meta["rig_toml"]
                     if name == VIDEO_METADATA:
-                        self._video_sizes.setdefault(meta.get("camera", ""), []).append(
-                            (int(meta["start_ns"]), int(meta["width"]), int(meta["height"]))
-                        )
+                        try:
+                            entry = (int(meta["start_ns"]), int(meta["width"]), int(meta["height"]))
+                        except (KeyError, ValueError):
+                            self._damage(
+                                pos, None, f"metadata {name!r} lacks start_ns, width or height; ignored"
+                            )
+                        else:
+                            self._video_sizes.setdefault(meta.get("camera", ""), []).append(entry)
                 elif op in (_OP_DATA_END, _OP_FOOTER):
                     return
             except (McapError, struct.error, UnicodeDecodeError) as exc:
