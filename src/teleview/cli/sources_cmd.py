@@ -137,8 +137,8 @@ def record_cmd(
         None,
         "--video",
         help="How images are stored: jpeg (one JPEG per frame, the default), png (lossless) or h264 (one "
-        "H.264 stream per camera, Foxglove CompressedVideo: about 25 times smaller than jpeg at the same quality "
-        "on the simulated cameras; needs GStreamer's x264 encoder to record and its H.264 decoder to replay).",
+        "H.264 stream per camera, Foxglove CompressedVideo: 29 times smaller than jpeg at a higher PSNR on the "
+        "simulated cameras; needs GStreamer's x264 encoder to record and its H.264 decoder to replay).",
     ),
     image_format: str = typer.Option(None, "--image-format", hidden=True, help="The former name of --video."),
     jpeg_quality: int = typer.Option(90, "--jpeg-quality", min=1, max=100, help="JPEG quality."),
@@ -148,7 +148,7 @@ def record_cmd(
         min=0,
         max=50,
         help="h264: x264's constant quality, 0 (lossless) to 50, lower is better and larger (default 23: the "
-        "PSNR of JPEG quality 90).",
+        "PSNR of JPEG quality 90 on the KITTI frames).",
     ),
     realtime: bool = typer.Option(False, "--realtime", help="Pace sim and mcap sources to the wall clock."),
     camera: str = typer.Option(None, "--camera", help="gst: the camera's name in the rig."),
