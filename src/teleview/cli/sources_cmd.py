@@ -156,9 +156,8 @@ def record_cmd(
 ) -> None:
     """Record SOURCE to an MCAP file (Foxglove schemas; opens in Foxglove and Rerun).
 
-    Images are stored compressed (a JPEG per frame, or with --video h264 one H.264 stream per camera), scans
-    as point clouds with per-point time, intensity, beam and column, and the
-    rig as rig.toml inside the file. Every sample is flushed as it is written: a recording cut off by a crash
+    Images are stored compressed (a JPEG per frame, or with --video h264 one H.264 stream per camera), scans as
+    point clouds with per-point time, intensity, beam and column, and the rig as rig.toml inside the file. Every sample is flushed as it is written: a recording cut off by a crash
     replays up to its last complete sample. Ctrl-C stops and closes the file properly. An existing file is
     replaced only with --force, and only once the new recording is complete.
     """
