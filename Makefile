@@ -11,6 +11,8 @@ NODE_STAMP := node_modules/.teleview-installed
 NATIVE_DIR := src/teleview/transport/native
 NATIVE_PLUGIN := $(NATIVE_DIR)/libgsttvrtpguard.so
 DEMO_ARGS ?=
+# the optional parts (pyproject.toml's extras) the tests need beside the core: all of them
+EXTRAS ?= dev,rerun,calib,parquet
 PYTEST_ARGS ?=
 
 APT_PACKAGES := \
@@ -40,7 +42,10 @@ $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "$(PYTHON) not found: install Debian's python3"; exit 1; }
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip wheel setuptools
-	$(PY) -m pip install -q -e '.[dev]'
+	@# teleview now needs only plain OpenCV; both wheels own cv2/, so a venv that has the contrib build drops both first
+	@if $(PY) -m pip show -q opencv-contrib-python-headless 2>/dev/null; then \
+		$(PY) -m pip uninstall -y -q opencv-contrib-python-headless opencv-python-headless; fi
+	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	@touch $@
 
 venv: apt $(STAMP)

@@ -14,10 +14,13 @@ queued behind the node's other Python threads (11 ms in transit instead of 4 ms)
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
 from .gst import init
+
+log = logging.getLogger("teleview.transport.guard")
 
 __all__ = ["RtpGuard"]
 
@@ -43,6 +46,7 @@ class RtpGuard:
         element = pipeline.get_by_name("guard")
         if element is not None:
             return NativeRtpGuard(element, payload_type, switch_after_s)
+        _notice_python_gate()
         return cls(pipeline.get_by_name("jb").get_static_pad("sink"), payload_type, switch_after_s)
 
     def __init__(self, pad, payload_type: int = 96, switch_after_s: float = 0.5):
@@ -141,6 +145,26 @@ class NativeRtpGuard:
         st = self._stats()
         host = st.get_value("sender_host") if st.has_field("sender_host") else None
         return (host, int(st.get_value("sender_port"))) if host else None
+
+
+#: the notice that the C gate is not built, said once per process (at the first receiver gated in Python)
+NATIVE_MISSING = (
+    "teleview's C RTP gate (tvrtpguard) is not built, so receivers gate packets in Python, which adds latency "
+    "under load: run `make native` in a checkout, or install a wheel built where GStreamer's development files are"
+)
+_noticed = threading.Event()
+
+
+def _notice_python_gate() -> None:
+    """Log :data:`NATIVE_MISSING` once, when the element is not installed (a pipeline built without the gate on
+    purpose, where it is installed, gets no notice)."""
+    if _noticed.is_set():
+        return
+    from .gst import element_available
+
+    if not element_available("tvrtpguard"):
+        _noticed.set()
+        log.warning(NATIVE_MISSING)
 
 
 def _source_address(buf) -> tuple[str, int] | None:
