@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 
+import numpy as np
 import pytest
 
 pytest.importorskip("gi")
@@ -50,3 +51,29 @@ def test_transport_auto_takes_the_first_working_hardware_encoder():
 
     assert pick_encoder(lambda name: True, works) == "vaapih264enc"
     assert order == ["nvh264enc", "vaapih264enc"]
+
+
+@pytest.mark.parametrize("width,height", [(66, 50), (622, 188), (98, 62), (64, 48)])
+def test_transport_encoder_any_width_round_trips(width, height):
+    """Widths whose RGB rows are not a multiple of 4 bytes (66, 622, 98) are padded as GStreamer lays
+    RGB out; oracle: the decoded frame against the smooth test image (PSNR), which a row-skewed frame fails."""
+    from teleview.transport.h264_decoder import H264Decoder
+    from teleview.transport.h264_encoder import H264Encoder
+
+    yy, xx = np.mgrid[0:height, 0:width]
+    img = np.stack([xx * 255 // max(1, width - 1), yy * 255 // max(1, height - 1), (xx + yy) % 256 // 2], -1)
+    img = img.astype(np.uint8)
+    enc = H264Encoder(width, height, fps=25, bitrate_kbit_s=4000)
+    dec = H264Decoder()
+    try:
+        chunks = []
+        for i in range(3):
+            chunks += enc.encode(img, i * 40_000_000)
+        frames = [f for f in (dec.decode(c.data) for c in chunks) if f is not None]
+    finally:
+        enc.close()
+        dec.close()
+    assert frames, "no frame decoded"
+    err = np.mean((frames[-1].astype(float) - img) ** 2)
+    psnr = 10 * np.log10(255**2 / max(err, 1e-9))
+    assert psnr > 30, psnr

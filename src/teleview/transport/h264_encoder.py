@@ -106,6 +106,16 @@ class H264Encoder:
         self.push(image, capture_ns)
         return self.pull(timeout_s)
 
+    def _rgb_rows(self, img: np.ndarray) -> bytes:
+        """RGB rows as GStreamer lays them out: each row padded to a multiple of 4 bytes."""
+        row = self.width * 3
+        stride = (row + 3) // 4 * 4
+        if stride == row:
+            return np.ascontiguousarray(img).tobytes()
+        padded = np.zeros((self.height, stride), np.uint8)
+        padded[:, :row] = img.reshape(self.height, row)
+        return padded.tobytes()
+
     def push(self, image: np.ndarray, capture_ns: int) -> None:
         """Hand one frame to the encoder, which encodes it in its own thread; :meth:`pull` collects the result.
         Pushing several encoders first and then pulling each encodes them side by side. ``image`` is RGB, or (when
@@ -120,11 +130,7 @@ class H264Encoder:
                 f"encoder expects ({self.height}, {self.width}, 3) uint8, got {img.shape} {img.dtype}"
             )
         else:
-            data = (
-                cv2.cvtColor(img, cv2.COLOR_RGB2YUV_I420).tobytes()
-                if self.i420
-                else np.ascontiguousarray(img).tobytes()
-            )
+            data = cv2.cvtColor(img, cv2.COLOR_RGB2YUV_I420).tobytes() if self.i420 else self._rgb_rows(img)
         with self._lock:
             pts = self._count * self._frame_ns
             self._count += 1
