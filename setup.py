@@ -13,6 +13,7 @@ import os
 import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 from setuptools import Distribution, setup
@@ -55,8 +56,9 @@ class BuildPy(build_py):
         flags, why = _native_flags()
         out = Path(self.build_lib) / NATIVE_TARGET
         if flags is None:
-            self.announce(
-                f"teleview: building without the C RTP gate ({why}); the Python gate will be used", 3
+            print(
+                f"teleview: building without the C RTP gate ({why}); the Python gate will be used",
+                file=sys.stderr,
             )
             return
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -66,8 +68,9 @@ class BuildPy(build_py):
         if built.returncode != 0:
             out.unlink(missing_ok=True)
             tail = built.stderr.strip().splitlines()[-1:] or ["no message"]
-            self.announce(
-                f"teleview: the C RTP gate did not compile ({tail[0]}); the Python gate will be used", 3
+            print(
+                f"teleview: the C RTP gate did not compile ({tail[0]}); the Python gate will be used",
+                file=sys.stderr,
             )
 
 
