@@ -2,7 +2,8 @@
 against the real server, engine, H.264 encoder and task.
 
 Oracles: the target's ground-truth 3D point projected through a pinhole with the page's display field of view
-(three.js PerspectiveCamera: f = (h / 2) / tan(vfov / 2) in both axes) gives where each eye's A1 ring must appear;
+(three.js PerspectiveCamera: f = (h / 2) / tan(vfov / 2) in both axes; the vfov the narrowest that holds the whole
+camera image in the eye, computed here from the camera's intrinsics) gives where each eye's A1 ring must appear;
 their difference is f * B / Z. The vehicle's motion is checked against the kinematic model's top speed."""
 
 from __future__ import annotations
@@ -52,13 +53,21 @@ def _centroid(mask: np.ndarray) -> np.ndarray:
     return np.array([u.mean(), v.mean()])
 
 
+def fitted_vfov_deg(cam, aspect: float) -> float:
+    """The preview's field of view for an eye of ``aspect``: the narrowest that holds the camera's whole image
+    (its outer pixel edges, here for a centred pinhole) in the eye."""
+    tan_h = (cam.width / 2) / cam.fx
+    tan_v = (cam.height / 2) / cam.fy
+    return 2 * math.degrees(math.atan(max(tan_v, tan_h / aspect)))
+
+
 def expected_a1_pixels(app, h: int, hw: int):
     """Where the A1 ring must be in each eye of a side-by-side preview (each eye ``hw`` x ``h`` px): the active
     target's ring point projected by that eye's overhead camera. (viewpoint, point, focal px, {eye: (x, y)})."""
     task = app.server.task
     vp = task.viewpoints["overhead"]
     point = task.targets[task.run.active] + [0, 0, 0.3 + 0.12]
-    vfov = app.server._hello()["task"]["viewpoints"]["overhead"]["vfov_deg"]
+    vfov = fitted_vfov_deg(vp.left, hw / h)
     f = (h / 2) / math.tan(math.radians(vfov) / 2)
     expected = {}
     for eye, cam in (("left", vp.left), ("right", vp.right)):
@@ -85,6 +94,8 @@ def test_preview_stereo_disparity_at_the_anchor_ar_modes_and_viewpoints(artifact
         hw = w // 2
         # A1: each eye's ring lies where the target's 3D point projects in that eye; they differ by f B / Z
         vp, point, f, expected = expected_a1_pixels(app, h, hw)
+        s = page.evaluate("window.immersive.summary()")
+        assert s["eye_vfov_deg"] == pytest.approx(fitted_vfov_deg(vp.left, s["eye_aspect"]), abs=0.05)
         mask = _magenta(a1)
         assert mask[:, :hw].sum() > 30 and mask[:, hw : 2 * hw].sum() > 30, "A1 ring not drawn in both eyes"
         got_l = _centroid(mask[:, :hw])
@@ -106,7 +117,7 @@ def test_preview_stereo_disparity_at_the_anchor_ar_modes_and_viewpoints(artifact
             assert app.server.task.augmentation == aug
         for aug in ("A2", "A3", "none"):
             changed = (np.abs(shots[aug].astype(int) - a1.astype(int)).max(2) > 60).sum()
-            assert changed > max(150, 5 * same), (
+            assert changed > max(100, 5 * same), (
                 f"{aug}: only {changed} pixels differ from A1 ({same} between A1s)"
             )
             assert _magenta(shots[aug]).sum() < 5  # the A1 ring is gone

@@ -1,4 +1,5 @@
-"""`teleview immersive`: the remote driving task in a browser or headset (WebXR), with depth-aiding AR."""
+"""`teleview immersive`: a stereo pair in a browser or headset (WebXR) with depth-aiding AR: the remote driving task,
+or any source's stereo pair (`--source`)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,20 @@ def immersive(
         None, help="Access token for non-loopback binds (default: generated and printed)."
     ),
     allow_host: list[str] = allow_host_option(),
+    source: str = typer.Option(
+        None,
+        "--source",
+        "-s",
+        help="Show this source's stereo pair instead of the remote task: sim, kitti:DRIVE (a raw drive: cam2 "
+        "and cam3), a .mcap recording, ros2:BAG. The AR marks the nearest obstacle in the machine's path, from "
+        "the source's live lidar depth.",
+    ),
+    pair: str = typer.Option(
+        None,
+        "--pair",
+        metavar="LEFT,RIGHT",
+        help="With --source: the two cameras to show (default: the rig's stereo pair, e.g. cam_a,cam_b in the sim).",
+    ),
     seed: int = typer.Option(0, help="Seed of the target layout and order."),
     targets: int = typer.Option(5, min=1, help="Targets to touch per attempt."),
     width: int = typer.Option(480, min=64, max=4096, help="Per-eye image width, px."),
@@ -42,15 +57,52 @@ def immersive(
     """Drive a toy vehicle to touch targets, seen through an overhead or a ground stereo pair (63 mm baseline)
     painted on per-eye projection spheres, with the A1 target indicator, A2 grid map or A3 XYZ distance drawn
     stereo-correctly. Opens as a desktop preview (side by side or anaglyph) when no headset is present.
-    Keys W A S D or arrows (or a gamepad) drive; the vehicle stops when the page goes quiet for 500 ms."""
+    Keys W A S D or arrows (or a gamepad) drive; the vehicle stops when the page goes quiet for 500 ms.
+
+    With --source, the eyes are that source's stereo pair on spheres from its rig's calibration, and the AR
+    (A1 ring, A2 map, A3 offsets) marks the nearest obstacle in the machine's path from the live lidar depth."""
     from teleview.cli.errors import require_finite
-    from teleview.console.immersive_app import make_immersive, serve_immersive
+    from teleview.console.immersive_app import StereoPairError, make_immersive, serve_immersive
 
     require_finite(duration=duration_s)
     from teleview.console.security import is_loopback, make_token
 
     if not is_loopback(host) and not token:
         token = make_token()
+    if pair is not None and source is None:
+        fail("--pair needs --source (the remote task has its own pairs)")
+    if source is not None:
+        from teleview.cli.sources_cmd import _open
+
+        names = None
+        if pair is not None:
+            names = tuple(c.strip() for c in pair.split(","))
+            if len(names) != 2 or not all(names):
+                fail(f"--pair {pair!r}: expected two camera names, LEFT,RIGHT (e.g. cam2,cam3)")
+        src = _open(source, None, realtime=True)
+        try:
+            server = make_immersive(
+                source=src,
+                pair=names,
+                source_name=source,
+                host=host,
+                port=port,
+                token=token,
+                allow_hosts=tuple(allow_host or ()),
+            )
+        except StereoPairError as exc:
+            fail(f"{source}: {exc}")
+        snap = serve_immersive(
+            server,
+            duration_s,
+            on_url=lambda url: typer.echo(f"teleview immersive ({source}) at {url}  (Ctrl-C to stop)"),
+        )
+        task = snap["task"]
+        typer.echo(
+            f"pair {task['pair'][0]},{task['pair'][1]}: {snap['streams'][0]['frames']} stereo frames, "
+            f"{task['scans']} depth scans, rejected controls {snap['control_errors']}"
+        )
+        return
     server = make_immersive(
         seed=seed,
         width=width,

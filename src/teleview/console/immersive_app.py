@@ -1,5 +1,7 @@
-"""The immersive console mode: the remote task's stereo video on per-eye projection spheres, depth-aiding AR (A1,
-A2, A3) drawn per eye, WebXR for a headset and a desktop preview (side by side, anaglyph) without one.
+"""The immersive console mode: a stereo pair's video on per-eye projection spheres, depth-aiding AR (A1, A2, A3)
+drawn per eye, WebXR for a headset and a desktop preview (side by side, anaglyph) without one. The pair is the
+remote task's (the default, and the study mode's) or a live rig's (:func:`make_immersive` with ``source``: the
+rig's stereo pair, the AR placed from its live depth, see :mod:`teleview.immersive.live`).
 
 The server is the console's (:class:`~teleview.console.server.ConsoleServer`: loopback by default, token otherwise,
 the same 24-byte chunk header) with its own page, its own control messages
@@ -24,7 +26,9 @@ from pathlib import Path
 from aiohttp import web
 
 from teleview.immersive.control import CONTROL_TYPES, TaskControlError, parse_task_control
+from teleview.immersive.live import LiveStereo, StereoPairError, StereoPairSource, stereo_pair
 from teleview.immersive.remote import RemoteTask, TaskSource
+from teleview.sensors import Source
 
 from .engine import ConsoleEngine
 from .server import ConsoleServer
@@ -37,6 +41,7 @@ __all__ = [
     "PlanMismatch",
     "check_plan",
     "load_study_session",
+    "StereoPairError",
 ]
 
 STATIC = (Path(__file__).parent / "static" / "immersive").resolve()
@@ -83,7 +88,7 @@ class ImmersiveServer(ConsoleServer):
     def __init__(
         self,
         engine: ConsoleEngine,
-        task: RemoteTask,
+        task: RemoteTask | LiveStereo,
         host="127.0.0.1",
         port=8090,
         token=None,
@@ -165,7 +170,11 @@ class ImmersiveServer(ConsoleServer):
         if ctl.type == "drive":
             self.task.drive(ctl.body["seq"], ctl.body["throttle"], ctl.body["steer"])
         elif ctl.type == "viewpoint":
-            self.task.set_viewpoint(ctl.body["name"])
+            try:
+                self.task.set_viewpoint(ctl.body["name"])
+            except ValueError as exc:  # a live rig has its one pair
+                await self._reject(client, "viewpoint", str(exc))
+                return
             await client.ws.send_str(json.dumps({"type": "ack", "viewpoint": ctl.body["name"]}))
         elif ctl.type == "augmentation":
             self.task.set_augmentation(ctl.body["name"])
@@ -190,7 +199,9 @@ class ImmersiveServer(ConsoleServer):
         if stream == "stereo" and tier == 0:
             state = self.task.frame_state(chunk.capture_ns - (self.engine.offset_ns or 0))
             if state is not None:
-                text = json.dumps({"type": "frame", "capture_us": chunk.capture_ns // 1000, **state})
+                # t_ns: the capture time on the server's wall clock (a live rig's frames carry its own clock)
+                wall = {"t_ns": chunk.capture_ns} if "t_ns" not in state else {}
+                text = json.dumps({"type": "frame", "capture_us": chunk.capture_ns // 1000, **state, **wall})
                 for client in list(self.clients):
                     if not client.queue.full():
                         client.queue.put_nowait(text)
@@ -201,6 +212,20 @@ class ImmersiveServer(ConsoleServer):
         run = self.task.run
         rep = self.page_report
         src = self.engine.source
+        page = {k: round(statistics.median(v), 2) for k, v in rep.items() if v}
+        render_ms = round(statistics.median(src.render_ms), 2) if getattr(src, "render_ms", None) else None
+        if getattr(self.task, "live", False):
+            snap["task"] = {
+                **self.task.snapshot(),
+                "reached": 0,
+                "targets": 0,
+                "control_accepted": dict(self.control_accepted),
+                "last_error": self.last_error,
+                "page": page,
+                "render_ms": render_ms,
+                "unpaired_frames": getattr(src, "unpaired", 0),
+            }
+            return snap
         snap["task"] = {
             "viewpoint": self.task.viewpoint,
             "augmentation": self.task.augmentation,
@@ -220,6 +245,9 @@ class ImmersiveServer(ConsoleServer):
 
 def make_immersive(
     seed: int = 0,
+    source: Source | None = None,
+    pair: tuple[str, str] | None = None,
+    source_name: str = "live",
     width: int = 480,
     height: int = 270,
     rate_hz: float = 20.0,
@@ -232,7 +260,26 @@ def make_immersive(
     session=None,
     allow_hosts: tuple[str, ...] = (),
 ) -> ImmersiveServer:
-    """The task, its source, a console engine encoding the two eyes, and the server (not started)."""
+    """The task, its source, a console engine encoding the two eyes, and the server (not started).
+
+    With ``source`` (any :class:`~teleview.sensors.Source` whose rig has a stereo pair; ``pair`` = (left, right)
+    camera names, else :func:`~teleview.immersive.live.stereo_pair` picks it) the eyes are that rig's pair at its
+    own size and rate, and the AR stands on its live depth; the task's options (seed, size, rate, targets) do not
+    apply. Raises StereoPairError when the rig has no such pair (the source is closed then)."""
+    if source is not None:
+        if session is not None:
+            raise ValueError("a study session runs on the remote task, not on a live source")
+        try:
+            left, right = stereo_pair(source.rig, pair)
+        except StereoPairError:
+            source.close()
+            raise
+        task = LiveStereo(source.rig, left, right, source_name)
+        stereo = StereoPairSource(source, task)
+        engine = ConsoleEngine(
+            stereo, _NoViews(), on_chunk=None, view_rate_hz=0, bitrate_kbit_s=bitrate_kbit_s
+        )
+        return ImmersiveServer(engine, task, host, port, token, None, allow_hosts)
     task = RemoteTask(seed=seed, width=width, height=height, targets=targets)
     source = TaskSource(task, rate_hz=rate_hz, wake_on_input=wake_on_input)
     engine = ConsoleEngine(source, _NoViews(), on_chunk=None, view_rate_hz=0, bitrate_kbit_s=bitrate_kbit_s)

@@ -24,7 +24,14 @@ from .scene_stereo import DEFAULT_BASELINE_M, TARGET_HEIGHT_M, TaskScene, task_v
 from .sphere import ProjectionSphere
 from .task import Arena, TaskRun, VehicleParams, VehicleState, place_targets, step_vehicle
 
-__all__ = ["RemoteTask", "TaskSource", "sphere_mesh", "ANCHOR_ABOVE_TARGET_M", "SPHERE_RADIUS_M"]
+__all__ = [
+    "RemoteTask",
+    "TaskSource",
+    "sphere_mesh",
+    "viewpoint_hello",
+    "ANCHOR_ABOVE_TARGET_M",
+    "SPHERE_RADIUS_M",
+]
 
 #: the A1 indicator floats this far above the top of the active target's post
 ANCHOR_ABOVE_TARGET_M = 0.12
@@ -56,6 +63,42 @@ def sphere_mesh(sphere: ProjectionSphere, cols: int = 24, rows: int = 14) -> dic
         "positions": np.round(local, 5).ravel().tolist(),
         "uvs": np.round(uvs, 6).ravel().tolist(),
         "indices": idx,
+    }
+
+
+def viewpoint_hello(vp) -> dict:
+    """What the page needs once per viewpoint: per eye the sphere's pose and mesh; the pair's size, baseline and
+    the angles the image spans (for the preview to fit the whole image in each eye's view)."""
+    eyes = {}
+    for eye, cam in (("left", vp.left), ("right", vp.right)):
+        sph = ProjectionSphere(cam, SPHERE_RADIUS_M, cam.world_from_camera)
+        eyes[eye] = {
+            "world_from_sphere": np.round(sph.world_from_sphere, 7).ravel().tolist(),
+            "mesh": sphere_mesh(sph),
+        }
+    cam = vp.left
+    # the image's outer edge (pixel centres at 0 .. W-1, so its edge at -0.5 and W-0.5), undistorted
+    s = np.linspace(0.0, 1.0, 65)
+    w, h = cam.width - 0.5, cam.height - 0.5
+    border = np.concatenate(
+        [
+            np.column_stack([-0.5 + s * (w + 0.5), np.full_like(s, -0.5)]),
+            np.column_stack([-0.5 + s * (w + 0.5), np.full_like(s, h)]),
+            np.column_stack([np.full_like(s, -0.5), -0.5 + s * (h + 0.5)]),
+            np.column_stack([np.full_like(s, w), -0.5 + s * (h + 0.5)]),
+        ]
+    )
+    xy = cam.undistort_normalised(cam.normalised_from_pixels(border))
+    vfov = 2 * np.degrees(np.arctan((vp.left.height / 2) / vp.left.fy))
+    return {
+        **eyes,
+        "baseline_m": vp.baseline_m,
+        "width": vp.left.width,
+        "height": vp.left.height,
+        "vfov_deg": float(vfov),
+        # the image's full extent about the sphere centre (distortion and principal point included)
+        "hfov_deg": float(2 * np.degrees(np.arctan(np.abs(xy[:, 0]).max()))),
+        "vfov_image_deg": float(2 * np.degrees(np.arctan(np.abs(xy[:, 1]).max()))),
     }
 
 
@@ -241,23 +284,7 @@ class RemoteTask:
 
     def hello(self) -> dict:
         """What the page needs once: per viewpoint and eye, the sphere mesh and pose; the task's constants."""
-        vps = {}
-        for name, vp in self.viewpoints.items():
-            eyes = {}
-            for eye, cam in (("left", vp.left), ("right", vp.right)):
-                sph = ProjectionSphere(cam, SPHERE_RADIUS_M, cam.world_from_camera)
-                eyes[eye] = {
-                    "world_from_sphere": np.round(sph.world_from_sphere, 7).ravel().tolist(),
-                    "mesh": sphere_mesh(sph),
-                }
-            vfov = 2 * np.degrees(np.arctan((vp.left.height / 2) / vp.left.fy))
-            vps[name] = {
-                **eyes,
-                "baseline_m": vp.baseline_m,
-                "width": vp.left.width,
-                "height": vp.left.height,
-                "vfov_deg": float(vfov),
-            }
+        vps = {name: viewpoint_hello(vp) for name, vp in self.viewpoints.items()}
         return {
             "viewpoints": vps,
             "augmentations": list(AUGMENTATIONS),

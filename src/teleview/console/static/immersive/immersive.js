@@ -104,7 +104,8 @@ function labelSprite(layer) {
 
 function buildViews(task) {
   for (const [name, vp] of Object.entries(task.viewpoints)) {
-    const v = { baseline: vp.baseline_m, vfov: vp.vfov_deg };
+    // vfov: the camera's; hfov / vfovImage: the angles its whole image spans (the preview fits them in each eye)
+    const v = { baseline: vp.baseline_m, vfov: vp.vfov_deg, hfov: vp.hfov_deg || null, vfovImage: vp.vfov_image_deg || vp.vfov_deg };
     for (const eye of ["left", "right"]) {
       const e = vp[eye];
       const geo = new THREE.BufferGeometry();
@@ -189,12 +190,14 @@ function applyFrameState(fs) {
     ring.scale.setScalar(0.018 * dist);
     // A3: the offsets to the target in the vehicle's frame, above the target on the same per-eye ray geometry
     label.position.copy(off).add(new THREE.Vector3(0, -0.045 * dist, 0));
+    label.userData.base = label.position.clone(); // keepLabelsInView() shifts it from here when it would be cut
     label.scale.set(0.24 * dist, 0.045 * dist, 1);
     if (label.visible) drawLabel(label, fs.xyz_m);
   }
   gridPlane.visible = aug === "A2";
   if (aug === "A2") drawGrid(fs.grid, fs.active, reachedSet);
-  $("targets").textContent = `${fs.reached} / ${state.task.targets}`;
+  $("targets").textContent = state.task.live ? (fs.xyz_m ? `nearest ${Math.hypot(...fs.xyz_m).toFixed(1)} m` : "none in path")
+    : `${fs.reached} / ${state.task.targets}`;
   state.dirty = true;
 }
 
@@ -212,6 +215,63 @@ function placeEyes(v, eyePositions) {
   }
 }
 
+// The preview's field of view for an eye of aspect ``aspect``: the camera's, widened where needed so that the whole
+// image (and so every AR element on it) is inside the eye's view
+function eyeVfov(v, aspect) {
+  const vf = Math.max(v.vfov, v.vfovImage);
+  if (!v.hfov) return vf;
+  const need = 2 * Math.atan(Math.tan((v.hfov * Math.PI) / 360) / aspect) * 180 / Math.PI;
+  return Math.max(vf, need);
+}
+
+// Each eye's A3 label, moved (if it would be cut at that eye's edge) by the same shift in both eyes, so its
+// disparity, and so the depth it fuses at, stays; the A2 map placed in the eyes' common view
+function keepLabelsInView(v) {
+  const MARGIN = 0.02; // NDC
+  const boxes = [];
+  scene.updateMatrixWorld();
+  for (const eye of ["left", "right"]) {
+    const label = v[eye].label;
+    if (!label.visible || !label.userData.base) continue;
+    label.position.copy(label.userData.base);
+    label.updateMatrixWorld(true);
+    const cam = cams[eye];
+    cam.updateMatrixWorld(true);
+    const p = new THREE.Vector3().setFromMatrixPosition(label.matrixWorld).applyMatrix4(cam.matrixWorldInverse);
+    const z = -p.z;
+    if (!(z > 0)) continue;
+    const tanV = Math.tan((cam.fov * Math.PI) / 360), tanH = tanV * cam.aspect;
+    const ndc = [p.x / (z * tanH), p.y / (z * tanV)];
+    const half = [label.scale.x / 2 / (z * tanH), label.scale.y / 2 / (z * tanV)];
+    boxes.push({ eye, label, z, tanH, tanV, ndc, half, cam });
+  }
+  if (!boxes.length) return;
+  const shift = [0, 0];
+  for (const k of [0, 1]) {
+    const lo = Math.min(...boxes.map((b) => b.ndc[k] - b.half[k])), hi = Math.max(...boxes.map((b) => b.ndc[k] + b.half[k]));
+    if (hi - lo > 2 - 2 * MARGIN) shift[k] = -(lo + hi) / 2; // wider than the view: centred
+    else if (lo < -1 + MARGIN) shift[k] = -1 + MARGIN - lo;
+    else if (hi > 1 - MARGIN) shift[k] = 1 - MARGIN - hi;
+  }
+  if (!shift[0] && !shift[1]) return;
+  for (const b of boxes) {
+    // the shift in the eye's camera axes at the label's depth, taken into the label's parent (the eye's sphere)
+    const x = new THREE.Vector3().setFromMatrixColumn(b.cam.matrixWorld, 0), y = new THREE.Vector3().setFromMatrixColumn(b.cam.matrixWorld, 1);
+    const world = new THREE.Vector3().setFromMatrixPosition(b.label.matrixWorld)
+      .addScaledVector(x, shift[0] * b.z * b.tanH).addScaledVector(y, shift[1] * b.z * b.tanV);
+    b.label.parent.updateMatrixWorld(true);
+    b.label.position.copy(b.label.parent.worldToLocal(world));
+  }
+}
+
+function placeHud(cam) {
+  // the A2 map 1.2 m ahead, in the lower left of the view, whatever the eye's field of view
+  const d = 1.2, tanV = Math.tan((cam.fov * Math.PI) / 360), tanH = tanV * cam.aspect;
+  const size = Math.min(0.32, 0.45 * d * tanV * 2, 0.45 * d * tanH * 2);
+  gridPlane.scale.setScalar(size / 0.32);
+  gridPlane.position.set(-d * tanH * 0.96 + size / 2, -d * tanV * 0.96 + size / 2, -d);
+}
+
 function previewEyes(v) {
   const head = headMatrix(v);
   const x = new THREE.Vector3().setFromMatrixColumn(head, 0);
@@ -224,7 +284,6 @@ function previewEyes(v) {
     const m = head.clone().multiply(FLIP).setPosition(pos[eye]);
     cams[eye].matrix.copy(m);
     cams[eye].matrixWorldNeedsUpdate = true;
-    cams[eye].fov = v.vfov;
   }
   hud.matrix.copy(head.clone().multiply(FLIP).setPosition(v.centre));
   hud.matrixWorldNeedsUpdate = true;
@@ -286,8 +345,9 @@ function renderPreview() {
     renderer.setScissorTest(true);
     renderer.setRenderTarget(null);
     renderer.setScissor(0, 0, w, h); renderer.setViewport(0, 0, w, h); renderer.clear();
+    for (const eye of ["left", "right"]) { cams[eye].aspect = hw / h; cams[eye].fov = eyeVfov(v, hw / h); cams[eye].updateProjectionMatrix(); }
+    placeHud(cams.left); keepLabelsInView(v);
     for (const [eye, x0] of [["left", 0], ["right", hw]]) {
-      cams[eye].aspect = hw / h; cams[eye].updateProjectionMatrix();
       renderer.setScissor(x0, 0, hw, h); renderer.setViewport(x0, 0, hw, h);
       renderer.render(scene, cams[eye]);
     }
@@ -299,8 +359,9 @@ function renderPreview() {
       rtL = new THREE.WebGLRenderTarget(bw, bh, { depthBuffer: false });
       rtR = new THREE.WebGLRenderTarget(bw, bh, { depthBuffer: false });
     }
+    for (const eye of ["left", "right"]) { cams[eye].aspect = w / h; cams[eye].fov = eyeVfov(v, w / h); cams[eye].updateProjectionMatrix(); }
+    placeHud(cams.left); keepLabelsInView(v);
     for (const [eye, rt] of [["left", rtL], ["right", rtR]]) {
-      cams[eye].aspect = w / h; cams[eye].updateProjectionMatrix();
       renderer.setRenderTarget(rt); renderer.clear(); renderer.render(scene, cams[eye]); // viewport: the target's
     }
     renderer.setRenderTarget(null); renderer.setViewport(0, 0, w, h); renderer.clear();
@@ -491,7 +552,7 @@ function sendDrive() {
   if (wasStill && (cmd[0] || cmd[1]) && !state.pendingInput) {
     state.pendingInput = { seq: state.seq, t: performance.now(), vehicle: state.shown ? state.shown.vehicle : null };
   }
-  if (inControl()) send({ type: "drive", seq: state.seq, throttle: cmd[0], steer: cmd[1] });
+  if (inControl() && !(state.task && state.task.live)) send({ type: "drive", seq: state.seq, throttle: cmd[0], steer: cmd[1] });
 }
 // One page at a time is in control (the server decides); the others watch and may take over.
 function inControl() { return !!state.control && state.control.you; }  // nothing is sent before the hello
@@ -500,7 +561,8 @@ function showControl(c) {
   $("control").hidden = c.you;
   $("control-text").textContent = c.you ? "" : c.taken ? "Another page took control; this page is watching."
     : c.held ? "Another page is in control; this page is watching." : "Nobody is in control.";
-  $("viewpoint").disabled = $("augmentation").disabled = !c.you;
+  $("viewpoint").disabled = !c.you || !!(state.task && state.task.live);
+  $("augmentation").disabled = !c.you;
   if (c.you) { state.seq = 0; setViewpoint(state.viewpoint); setAugmentation(state.augmentation); }
 }
 $("take-control").addEventListener("click", () => send({ type: "take_control" }));
@@ -528,7 +590,10 @@ canvas.addEventListener("pointermove", (e) => {
 function send(obj) { if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(obj)); }
 function ping() { send(clock.ping()); }
 
-function setViewpoint(name) { state.viewpoint = name; $("viewpoint").value = name; if (inControl()) send({ type: "viewpoint", name }); }
+function setViewpoint(name) {
+  state.viewpoint = name; $("viewpoint").value = name;
+  if (inControl() && !(state.task && state.task.live)) send({ type: "viewpoint", name });
+}
 function setAugmentation(name) { state.augmentation = name; $("augmentation").value = name; if (inControl()) send({ type: "augmentation", name }); if (state.shown) applyFrameState(state.shown); }
 function setMode(name) { state.mode = name; $("mode").value = name; state.dirty = true; }
 $("viewpoint").addEventListener("change", (e) => { setViewpoint(e.target.value); e.target.blur(); });
@@ -536,14 +601,20 @@ $("augmentation").addEventListener("change", (e) => { setAugmentation(e.target.v
 $("mode").addEventListener("change", (e) => { setMode(e.target.value); e.target.blur(); });
 $("enter-vr").addEventListener("click", () => enterXR().catch((err) => { $("xr-status").textContent = `XR failed: ${err}`; }));
 
+// stereo frames presented per second (each draws both eyes), over the last 50
+function videoFps() {
+  const p = state.presentTimes;
+  return p.length > 2 ? (p.length - 1) * 1000 / (p[p.length - 1] - p[0]) : null;
+}
+
 function refreshReadouts() {
   const f = (x, d = 1) => (x === null ? "–" : x.toFixed(d));
   $("video-latency").textContent = f(median(state.videoLatency));
   $("control-latency").textContent = f(median(state.controlLatency));
   $("frame-ms").textContent = f(median(state.frameMs));
   $("render-ms").textContent = f(median(state.renderMs), 2);
-  const p = state.presentTimes;
-  $("video-fps").textContent = p.length > 2 ? ((p.length - 1) * 1000 / (p[p.length - 1] - p[0])).toFixed(1) : "–";
+  const fps = videoFps();
+  $("video-fps").textContent = fps === null ? "–" : fps.toFixed(1);
   $("rejected").textContent = String(state.rejected);
   const ok = (a) => a.slice(-100).filter((x) => Number.isFinite(x) && x >= 0);
   send({ type: "report", control_latency_ms: ok(state.controlLatency), frame_ms: ok(state.frameMs), video_latency_ms: ok(state.videoLatency) });
@@ -600,6 +671,15 @@ async function checkCodec(codec) {
 function onHello(msg) {
   state.hello = msg; state.codec = msg.codec; state.task = msg.task;
   checkCodec(msg.codec);
+  if (msg.task.live) {
+    // a live rig: its one stereo pair, nothing to drive
+    const sel = $("viewpoint");
+    sel.innerHTML = "";
+    const o = document.createElement("option"); o.value = msg.task.viewpoint; o.textContent = `${msg.task.pair.join(" / ")} (${msg.task.source})`;
+    sel.appendChild(o);
+    state.viewpoint = msg.task.viewpoint;
+    $("hint").textContent = "look: drag the view · AR: the nearest obstacle in the machine's path, from the live lidar depth";
+  }
   if (!Object.keys(views).length) {
     const vp0 = Object.values(msg.task.viewpoints)[0];
     state.video = { ...eyeTexture("stereo", 2 * vp0.width, vp0.height), haveKey: false };
@@ -664,7 +744,8 @@ window.immersive = {
   summary: () => ({
     presented: state.presented, rendered: state.rendered, display_frames: state.displayFrames, errors: state.errors, skipped: state.skipped, rejected: state.rejected, viewpoint: state.shown && state.shown.viewpoint,
     augmentation: state.augmentation, mode: state.mode, xr_supported: state.xrSupported, webgl: !!renderer, webgl_error: glError, unsupported: state.unsupported,
-    anchors: state.shown && state.shown.anchors, video_latency_ms: median(state.videoLatency),
+    anchors: state.shown && state.shown.anchors, xyz_m: state.shown && state.shown.xyz_m, live: !!(state.task && state.task.live),
+    eye_vfov_deg: cams.left.fov, eye_aspect: cams.left.aspect, video_fps: videoFps(), video_latency_ms: median(state.videoLatency),
     control_latency_ms: [...state.controlLatency], frame_ms: median(state.frameMs), render_ms: median(state.renderMs),
     arrival_ms: median(state.arrival), decoded_ms: median(state.decoded), canvas: [canvas.width, canvas.height], vehicle: state.shown && state.shown.vehicle, study: state.study,
     control: state.control,
