@@ -14,6 +14,11 @@ same run:
 - where each stereo frame's time went (the page's per-frame trace: capture to server send, send to arrival, arrival
   to decoded, decoded to drawn into the texture, to the display frame that draws it, its drawing).
 
+``--source SOURCE`` (e.g. ``sim:width=640,height=360``) measures the immersive mode on that source's stereo pair
+instead: the stereo frames the page presents per second (each draws both eyes on their spheres, with the AR of the
+frame), per AR mode, beside the rate the server sends and the source's camera rate, and the share of presented
+frames whose AR is in both eyes; writes ``results/<name>.json`` (default ``immersive_source``).
+
 ``--before REV`` measures the control latency of the code at git revision REV (its ``src`` exported to a temporary
 folder: the server and the page it serves) and of the working tree, in fresh processes alternated round by round
 (``--rounds``), and writes ``results/<name>_before_after.json``.
@@ -234,6 +239,54 @@ def before_after(args) -> dict:
     return out
 
 
+FPS_GOAL = 25.0
+
+
+def measure_source(page, args) -> dict:
+    """Per-eye presented frame rate on a live source's pair, per AR mode (A1, A3), over ``args.seconds`` each."""
+    from teleview.sources import open_source
+
+    src = open_source(args.source, realtime=True)
+    camera_hz = max(spec.rate_hz for spec in src.rig.cameras.values())
+    server = make_immersive(source=src, port=0, source_name=args.source)
+    out = {"camera_rate_hz": camera_hz, "modes": {}}
+    with RunningServer(server) as app:
+        page.goto(app.url + f"?scale={args.scale}")
+        page.wait_for_function(
+            "window.immersive && window.immersive.summary().presented > 10", timeout=90_000
+        )
+        time.sleep(3.0)  # warm-up
+        for aug in ("A1", "A3"):
+            page.select_option("#augmentation", aug)
+            time.sleep(1.0)
+            p0 = page.evaluate("window.immersive.state.presented")
+            f0 = app.server.snapshot()["streams"][0]["frames"]
+            both = total = 0
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < args.seconds:
+                a = page.evaluate("window.immersive.summary().anchors")
+                total += 1
+                both += bool(a and a.get("left") and a.get("right"))
+                time.sleep(0.25)
+            dt = time.monotonic() - t0
+            p1 = page.evaluate("window.immersive.state.presented")
+            snap = app.server.snapshot()
+            s = page.evaluate(_PAGE_STATE)
+            out["modes"][aug] = {
+                "page_presented_fps_per_eye": round((p1 - p0) / dt, 2),
+                "server_sent_fps": round((snap["streams"][0]["frames"] - f0) / dt, 2),
+                "ar_in_both_eyes_share": round(both / max(total, 1), 3),
+                "frame_ms": _stats(s["frame"]),
+                "render_cpu_ms": _stats(s["render"]),
+                "video_latency_ms": _stats(s["video"]),
+                "decoder_errors": s["errors"],
+                "depth_ms_median": snap["task"]["depth_ms"],
+                "load_average_1min_after": round(os.getloadavg()[0], 2),
+            }
+        out["server"] = {k: v for k, v in snap.items() if k in ("streams", "control_errors", "task")}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presses", type=int, default=20)
@@ -246,6 +299,8 @@ def main() -> None:
         "--before", metavar="REV", help="also measure git revision REV, alternated with this tree"
     )
     ap.add_argument("--rounds", type=int, default=3, help="with --before: rounds of (before, after)")
+    ap.add_argument("--source", help="measure the immersive mode on this source's stereo pair")
+    ap.add_argument("--seconds", type=float, default=10.0, help="with --source: seconds per AR mode")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -255,6 +310,38 @@ def main() -> None:
     env["versions"]["three"] = _three_version()
     settings = {k: v for k, v in vars(args).items() if k != "worker"}
     settings |= {"viewport": VIEWPORT, "sbs_preview": True, "augmentation": "A1"}
+    if args.source:
+        name = args.name if args.name != "immersive" else "immersive_source"
+        with browser_page(VIEWPORT) as page:
+            env["versions"]["chromium"] = page.context.browser.version if page.context.browser else None
+            res = measure_source(page, args)
+        worst = min(m["page_presented_fps_per_eye"] for m in res["modes"].values())
+        out = {
+            "what": "immersive mode on a source's stereo pair: stereo frames presented per second in the desktop "
+            "preview (side by side; each presented frame draws both eyes with its AR), Chromium + SwiftShader, "
+            "loopback",
+            "settings": {
+                "source": args.source,
+                "scale": args.scale,
+                "viewport": VIEWPORT,
+                "seconds": args.seconds,
+            },
+            "goal_fps_per_eye": FPS_GOAL,
+            "worst_mode_fps_per_eye": worst,
+            "meets_goal": worst >= FPS_GOAL,
+            # the baseline in the same run: what the source itself offers
+            "ratio_presented_over_camera_rate": round(worst / res["camera_rate_hz"], 3),
+            **res,
+            **env,
+        }
+        path = write(name, out)
+        for aug, m in res["modes"].items():
+            print(
+                f"{aug}: page {m['page_presented_fps_per_eye']} fps per eye, server {m['server_sent_fps']} fps, "
+                f"AR in both eyes {m['ar_in_both_eyes_share']:.0%}, frame {m['frame_ms'].get('median')} ms"
+            )
+        print(f"camera {res['camera_rate_hz']} Hz; meets {FPS_GOAL} fps: {out['meets_goal']}; wrote {path}")
+        return
     if args.before:
         env["load_average_at_start"] = env.pop("load_average")
         ba = before_after(args)
