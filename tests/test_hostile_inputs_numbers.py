@@ -100,7 +100,9 @@ def test_huge_pattern_camera_in_a_topology_is_one_line(tmp_path):
     topo = tmp_path / "topology.toml"
     topo.write_text(text.replace('source = "pattern:640x480@25"', 'source = "pattern:100000x100000@25"', 1))
     proc = teleview("node", "cam_a", "--topology", topo, "--duration", "1", timeout=120)
-    assert_user_error(proc, "width")
+    assert_user_error(proc, f"{topo}:", "16384 pixels")  # the file, its line, and the limit
+    up = teleview("stream", "up", topo, "--duration", "1", timeout=120)  # refused before any node starts
+    assert_user_error(up, f"{topo}:", "16384 pixels")
 
 
 # -- study files --------------------------------------------------------------------------------------------------
