@@ -11,6 +11,7 @@ a newer one replaces it."""
 
 from __future__ import annotations
 
+import os
 import threading
 
 import cv2
@@ -22,6 +23,9 @@ from teleview.sensors import Frame, Scan
 from teleview.views.pipeline import PipelineConfig, ViewPipeline
 
 __all__ = ["ViewPipelineProducer", "colourise_depth"]
+
+#: how much lower the scan thread runs than the frames (nice increment)
+SCAN_NICE = 10
 
 #: page toggle name -> pipeline stage it switches
 TOGGLES = {"occluder_removal": "occluder", "lidar_filter": "filter", "pierce_removal": "pierce"}
@@ -152,6 +156,11 @@ class ViewPipelineProducer:
 
     def _scan_loop(self) -> None:
         bg = self._bg
+        try:  # below the frames and the cameras' forwarding (Linux: a thread's own nice value, inherited by the
+            # pipeline's worker threads this thread starts)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), SCAN_NICE)
+        except (AttributeError, OSError):
+            pass
         while True:
             with self._scan_cv:
                 while self._pending is None and not self._closing:
