@@ -186,13 +186,23 @@ def _summarise(log: dict[str, list], duration_s: float) -> dict:
 
 
 def run_scenario(name: str, duration_s: float, warmup_s: float, soak: bool = False) -> dict:
+    if name == "normal_no_scan_thread":  # the baseline: each view waits for its scan's work
+        result = _run_scenario("normal", duration_s, warmup_s, soak, ["--no-scan-thread"])
+        result["scenario"] = name
+        return result
+    return _run_scenario(name, duration_s, warmup_s, soak)
+
+
+def _run_scenario(
+    name: str, duration_s: float, warmup_s: float, soak: bool = False, extra_args: tuple = ()
+) -> dict:
     from console_harness import CHROMIUM, CHROMIUM_ARGS
     from playwright.sync_api import sync_playwright
 
     lab = None
     netns = None
     executable = CHROMIUM
-    demo_args: list[str] = []
+    demo_args: list[str] = list(extra_args)
     tmp = tempfile.TemporaryDirectory(prefix="tv-bench-")
     if name == "link4mbit":
         from netns import Lab
@@ -235,7 +245,7 @@ def run_scenario(name: str, duration_s: float, warmup_s: float, soak: bool = Fal
             check=True,
         )
         netns = srv
-        demo_args = ["--host", srv_ip, "--port", "8080", "--token", "bench-" + os.urandom(6).hex()]
+        demo_args += ["--host", srv_ip, "--port", "8080", "--token", "bench-" + os.urandom(6).hex()]
         wrapper = Path(tmp.name) / "chromium-in-netns"
         wrapper.write_text(f'#!/bin/sh\nexec ip netns exec {cli} {CHROMIUM} "$@"\n')
         wrapper.chmod(0o755)
@@ -243,7 +253,7 @@ def run_scenario(name: str, duration_s: float, warmup_s: float, soak: bool = Fal
     else:
         port = _free_tcp_port(8080)
         if port != 8080:
-            demo_args = ["--port", str(port)]
+            demo_args += ["--port", str(port)]
     t_start = time.time()
     demo = Demo(demo_args, netns=netns)
     extra_args = []
@@ -453,7 +463,9 @@ def _verdicts(result: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
-        "--scenarios", default="normal,cpu4x,link4mbit", help="comma-separated: normal, cpu4x, link4mbit"
+        "--scenarios",
+        default="normal,normal_no_scan_thread,cpu4x,link4mbit",
+        help="comma-separated: normal, normal_no_scan_thread (the baseline: no scan thread), cpu4x, link4mbit",
     )
     ap.add_argument(
         "--duration", type=float, default=60.0, help="seconds measured per scenario, after the warm-up"

@@ -13,6 +13,16 @@ def register(app: typer.Typer) -> None:
     app.command("console")(console)
 
 
+def scan_thread_option():
+    """``--scan-thread/--no-scan-thread``, shared by the live console commands."""
+    return typer.Option(
+        True,
+        "--scan-thread/--no-scan-thread",
+        help="Live: work on each lidar scan on its own thread, so the derived views follow the cameras with the "
+        "last scan that is ready (--no-scan-thread: each view waits for its newest scan's work).",
+    )
+
+
 def allow_host_option():
     """``--allow-host NAME`` (repeatable), shared by every command that serves a page."""
     return typer.Option(
@@ -34,6 +44,7 @@ def console(
         None, help="Access token for non-loopback binds (default: generated and printed)."
     ),
     allow_host: list[str] = allow_host_option(),
+    scan_thread: bool = scan_thread_option(),
     view_rate_hz: float = typer.Option(
         0.0,
         "--view-rate",
@@ -87,6 +98,7 @@ def console(
         port=port,
         token=token,
         allow_hosts=tuple(allow_host or ()),
+        scan_thread=scan_thread,
         view_rate_hz=view_rate_hz,
         duration_s=duration_s,
         on_url=lambda url: typer.echo(f"teleview console at {url}  (Ctrl-C to stop)"),

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.console_cmd import allow_host_option
+from teleview.cli.console_cmd import allow_host_option, scan_thread_option
 
 
 def register(app: typer.Typer) -> None:
@@ -49,6 +49,7 @@ def demo(
         None, help="Live: console access token (default: generated for non-loopback binds)."
     ),
     allow_host: list[str] = allow_host_option(),
+    scan_thread: bool = scan_thread_option(),
 ) -> None:
     """Run the simulated mine drift: two cameras and a 64-beam lidar, with the boom that occludes camera A."""
     from teleview.cli import demo_run
@@ -77,4 +78,5 @@ def demo(
             port=port,
             token=token,
             allow_hosts=tuple(allow_host or ()),
+            scan_thread=scan_thread,
         )

@@ -133,6 +133,7 @@ def run_live(
     view_rate_hz: float = 0.0,
     transport: bool = True,
     allow_hosts: tuple[str, ...] = (),
+    scan_thread: bool = True,
 ) -> dict:
     """Run the sim in real time behind the operator console (printed URL, nothing opened), with a live rate table
     in the terminal, until Ctrl-C (or ``duration_s``). With ``transport`` the simulated site runs in its own
@@ -224,6 +225,7 @@ def run_live(
             port=port,
             token=token,
             allow_hosts=allow_hosts,
+            scan_thread=scan_thread,
             view_rate_hz=view_rate_hz,
             duration_s=duration_s,
             on_url=ready,

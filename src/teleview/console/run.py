@@ -69,18 +69,20 @@ def serve(
     on_url=print,
     on_tick=None,
     allow_hosts: tuple[str, ...] = (),
+    scan_thread: bool = True,
 ) -> dict:
     """Serve ``source`` at http://host:port until Ctrl-C (or ``duration_s``); returns the final stats.
     ``view_rate_hz`` 0: the derived views follow the primary camera's frames (as fast as they can be made).
 
     ``on_url(url)`` is called once the server listens; ``on_tick(snapshot)`` four times a second. ``allow_hosts``:
-    host names the page may be opened at besides the bind address and localhost."""
+    host names the page may be opened at besides the bind address and localhost. ``scan_thread``: each scan's work
+    on its own thread, so the views follow the cameras (False: each view waits for its scan's work)."""
     if not is_loopback(host) and not token:
         token = make_token()
     tune_allocator()
     engine = ConsoleEngine(
         source,
-        make_producer(source.rig, scan_thread=True),
+        make_producer(source.rig, scan_thread=scan_thread),
         on_chunk=lambda *_: None,
         view_rate_hz=view_rate_hz,
     )
