@@ -187,14 +187,19 @@ def _summarise(log: dict[str, list], duration_s: float) -> dict:
 
 def run_scenario(name: str, duration_s: float, warmup_s: float, soak: bool = False) -> dict:
     if name == "normal_no_scan_thread":  # the baseline: each view waits for its scan's work
-        result = _run_scenario("normal", duration_s, warmup_s, soak, ["--no-scan-thread"])
+        result = _run_scenario("normal", duration_s, warmup_s, soak, ["--no-scan-thread"], shot_name=name)
         result["scenario"] = name
         return result
     return _run_scenario(name, duration_s, warmup_s, soak)
 
 
 def _run_scenario(
-    name: str, duration_s: float, warmup_s: float, soak: bool = False, extra_args: tuple = ()
+    name: str,
+    duration_s: float,
+    warmup_s: float,
+    soak: bool = False,
+    extra_args: tuple = (),
+    shot_name: str | None = None,
 ) -> dict:
     from console_harness import CHROMIUM, CHROMIUM_ARGS
     from playwright.sync_api import sync_playwright
@@ -326,7 +331,7 @@ def _run_scenario(
                 "browser": _cpu_s(browser) - cpu0["browser"],
             }
             rss1 = _rss_mb(procs["demo"]) + _rss_mb(procs["site"])
-            shot = RESULTS / f"demo_{name}.png"
+            shot = RESULTS / f"demo_{shot_name or name}.png"
             page.screenshot(path=str(shot))
             flow = page.evaluate("window.teleview.flow()")
             ctx.close()
