@@ -125,8 +125,11 @@ def test_answers_and_steps_out_of_turn_are_refused(short_plan, tmp_path):
     assert not session.attempt_over(task, now_s=60.0)
     assert session.attempt_over(task, now_s=120.0)  # the time limit ends an attempt without touches
     rows = session.finish_attempt(task)
-    assert [r["measure"] for r in rows] == ["targets_reached"] and rows[0]["value"] == 0
+    # no target reached: the time to target is recorded as the attempt's time limit, censored (a lower bound)
+    assert [r["measure"] for r in rows] == ["targets_reached", "time_to_target_s"] and rows[0]["value"] == 0
+    assert rows[1]["value"] == 120.0 and rows[1]["censored"] == 1 and "censored" not in rows[0]
     assert attempt_measures(task.run.metrics) == {"targets_reached": 0.0}
+    assert attempt_measures(task.run.metrics, 42.0) == {"targets_reached": 0.0, "time_to_target_s": 42.0}
 
 
 def test_a_plan_that_does_not_match_the_study_is_refused_with_the_reason(short_plan, tmp_path):
@@ -200,7 +203,8 @@ def test_the_study_runs_over_the_websocket(short_plan, tmp_path):
 
     asyncio.run(main())
     rows = pd.read_csv(out)
-    assert list(rows["measure"][16:]) == ["targets_reached"] and rows["value"].iloc[16] == 0
+    assert list(rows["measure"][16:]) == ["targets_reached", "time_to_target_s"] and rows["value"].iloc[16] == 0
+    assert rows["censored"].iloc[17] == 1 and 0 < rows["value"].iloc[17] <= 120  # how long the attempt ran
 
 
 def test_qoe_run_refuses_a_mismatched_plan_on_the_command_line(short_plan, tmp_path):

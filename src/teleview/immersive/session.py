@@ -38,12 +38,15 @@ class SessionError(ValueError):
     """A session step or answer that does not fit the session; the text says what was expected."""
 
 
-def attempt_measures(metrics: AttemptMetrics) -> dict[str, float]:
+def attempt_measures(metrics: AttemptMetrics, attempt_s: float | None = None) -> dict[str, float]:
     """The thesis's implicit metrics of one attempt: targets reached, and over the touched targets the mean time to
     reach one (s), the mean time spent near one before touching it (s), and the mean touch error (cm). Without a
-    touch only ``targets_reached`` (0) has a value."""
+    touch only ``targets_reached`` (0) has a value, and with ``attempt_s`` (how long the attempt ran, s) the time to
+    target is that time, censored: the target was not reached within it (see :data:`CENSORED`)."""
     out = {"targets_reached": float(metrics.targets_reached)}
     t = metrics.touches
+    if not t and attempt_s is not None:
+        out["time_to_target_s"] = float(attempt_s)
     if t:
         out["time_to_target_s"] = sum(e.time_to_reach_s for e in t) / len(t)
         out["time_near_target_s"] = sum(e.time_near_s for e in t) / len(t)
@@ -70,13 +73,17 @@ class Question:
     anchors: tuple[str, ...] = ()
 
 
+#: the measures :func:`attempt_measures` gives as a lower bound when no target was reached (``censored`` = 1)
+CENSORED = ("time_to_target_s",)
+
+
 class CsvRowSink:
     """Appends long-table rows to a CSV file; each :meth:`append` is written, flushed and fsynced before it returns.
     An existing file is continued only if its header is the same."""
 
     def __init__(self, path: str | Path, factors: tuple[str, ...]):
         self.path = Path(path)
-        self.columns = ["participant", "trial", "phase", *factors, "measure", "value", "time_ns"]
+        self.columns = ["participant", "trial", "phase", *factors, "measure", "value", "time_ns", "censored"]
         if self.path.exists() and self.path.stat().st_size > 0:
             with self.path.open(newline="") as f:
                 header = next(csv.reader(f), [])
@@ -214,8 +221,13 @@ class StudySession:
         if self.attempt_started_s is None:
             raise SessionError(f"the attempt of trial {trial.trial} has not started")
         t_ns = time.time_ns() if t_ns is None else t_ns
-        values = attempt_measures(task.run.metrics)
+        ran_s = min(max(0.0, time.monotonic() - self.attempt_started_s), self.attempt_limit_s)
+        values = attempt_measures(task.run.metrics, ran_s)
+        missed = not task.run.metrics.touches
         rows = [self._row(trial, trial.phase, m, v, t_ns) for m, v in values.items() if m in self.measures]
+        for r in rows:
+            if missed and r["measure"] in CENSORED:
+                r["censored"] = 1  # not reached within the attempt: the value is how long it ran
         self.sink.append(rows)
         self.attempt_started_s = None
         self._k += 1
