@@ -549,3 +549,37 @@ def test_any_text_is_a_control_message_or_a_control_error():
             assert len(str(exc)) < 400
 
     check()
+
+
+class _OneView:
+    """A producer with one view (the camera as it is), to see what the pages' display widths do."""
+
+    streams = {"view": (160, 120)}
+    augmentations: dict = {}
+    novel_views: dict = {}
+
+    def process(self, frames, scan):
+        f = next(iter(frames.values()))
+        return {"view": f.image}, {}
+
+
+def test_views_follow_the_widest_page_and_display_messages_are_checked():
+    with _console(producer=_OneView()) as r:
+        eng = r.server.engine
+        a, b = RawWebSocket(r.server.port), RawWebSocket(r.server.port)
+        a.next_json("hello")
+        b.next_json("hello")
+        b.send_text(
+            json.dumps({"type": "display", "streams": {"view": 70, "cam_a": 40}})
+        )  # a watching page may
+        a.send_text(json.dumps({"type": "display", "streams": {"view": 100}}))
+        assert _wait(lambda: eng._display_w.get("view") == 100)
+        assert "cam_a" not in eng._display_w  # cameras are forwarded as they come, never rescaled
+        assert _wait(lambda: eng.stats["view"].width == 100)  # encoded at the widest page's width
+        a.close()
+        assert _wait(lambda: eng._display_w.get("view") == 70)  # the wider page left
+        for bad in ({"view": 10}, {"view": 1.5}, {"view": True}, {"view": "wide"}, [1]):
+            b.send_text(json.dumps({"type": "display", "streams": bad}))
+            assert b.next_json("error")["reason"] == "malformed"
+        b.close()
+        assert _wait(lambda: eng._display_w.get("view") is None)  # no page: full size

@@ -74,6 +74,10 @@ class StreamStats:
         }
 
 
+#: the narrowest a view stream is made for a page (pixels)
+MIN_DISPLAY_WIDTH = 64
+
+
 def _even(n: int) -> int:
     return n - (n % 2)
 
@@ -138,6 +142,8 @@ class ConsoleEngine:
         self.low_tier = False
         self.on_low_chunk: Callable[[str, EncodedChunk], None] | None = None
         self._low: dict[str, H264Encoder] = {}
+        #: view stream -> the widest any page shows it at (device pixels); None: its own width
+        self._display_w: dict[str, int | None] = {}
         self.error: BaseException | None = None
 
     # -- control ----------------------------------------------------------------------------------------------
@@ -293,7 +299,7 @@ class ConsoleEngine:
                 pushed = [
                     name
                     for name, image in images.items()
-                    if self._publish(name, image, capture_ns, wait=False)
+                    if self._publish(name, self._displayed(name, image), capture_ns, wait=False)
                 ]
                 for name in pushed:
                     self._collect(name)
@@ -365,6 +371,22 @@ class ConsoleEngine:
         small = cv2.resize(img, (lw, lh), interpolation=cv2.INTER_AREA)
         for chunk in enc.encode(small, self.capture_wall_ns(capture_ns)):
             self.on_low_chunk(name, chunk)
+
+    def set_display_width(self, stream: str, width: int | None) -> None:
+        """The widest any page shows view ``stream`` at (device pixels; None: no page says): the view is encoded no
+        wider than that (nor than its own width), so no page decodes pixels it does not show."""
+        if stream in self.producer.streams:
+            self._display_w[stream] = None if width is None else max(MIN_DISPLAY_WIDTH, int(width))
+
+    def _displayed(self, name: str, image: np.ndarray) -> np.ndarray:
+        """``image`` scaled down to the width the pages show stream ``name`` at (area average), if narrower."""
+        cap = self._display_w.get(name)
+        h, w = image.shape[:2]
+        if cap is None or w <= cap or image.ndim != 3:
+            return image
+        nw = _even(cap)
+        nh = max(2, _even(round(h * nw / w)))
+        return cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
 
     def _resize(self, name: str, width: int, height: int) -> None:
         """Stream ``name`` changed size (a source whose frames carry their own rig): its encoder starts again at

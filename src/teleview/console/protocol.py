@@ -14,7 +14,9 @@ drops, latency), ``pong`` (clock sync), ``error`` (a rejected control message, w
 
 Page to server, text JSON control messages, each validated by :func:`parse_control` (bounded before it is parsed:
 size, nesting, number length, see :func:`teleview.untrusted.loads_bounded`); ``{"type": "take_control"}`` (this
-page takes control from the page that held it); and flow-control acks,
+page takes control from the page that held it); ``{"type": "display", "streams": {name: width}}`` (the device
+pixels this page shows each view at: views are encoded no wider than the widest page shows them); and flow-control
+acks,
 ``{"type": "ack", "bytes": N}`` with N the binary message bytes the page has received so far (:func:`parse_ack`):
 the server sends a page that falls behind only what it can take (each stream skips to its next key frame).
 """
@@ -138,6 +140,20 @@ def parse_control(text: str | bytes, augmentations: set[str], novel_views: set[s
         if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
             raise ControlError(f"field 'client_ms' must be a finite number, got {shown(t)}")
         return Control("ping", {"client_ms": float(t)})
+    if kind == "display":
+        streams = msg.get("streams")
+        if not isinstance(streams, dict) or len(streams) > 64:
+            raise ControlError(
+                "field 'streams' must be an object of stream name -> displayed width in pixels"
+            )
+        out_w = {}
+        for name, val in streams.items():
+            if isinstance(val, bool) or not isinstance(val, int) or not 16 <= val <= 16384:
+                raise ControlError(
+                    f"displayed width of {shown(name)} must be an integer 16 to 16384, got {shown(val)}"
+                )
+            out_w[name] = val
+        return Control("display", {"streams": out_w})
     if kind == "latency_report":
         streams = msg.get("streams")
         if not isinstance(streams, dict) or len(streams) > 64:
@@ -156,5 +172,6 @@ def parse_control(text: str | bytes, augmentations: set[str], novel_views: set[s
             out[name] = float(val)
         return Control("latency_report", {"streams": out})
     raise ControlError(
-        f"field 'type' must be one of toggle, novel_pose, ping, latency_report, take_control; got {shown(kind)}"
+        "field 'type' must be one of toggle, novel_pose, ping, latency_report, display, take_control; "
+        f"got {shown(kind)}"
     )

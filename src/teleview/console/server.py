@@ -142,6 +142,8 @@ class _Client:
     acks: int = 0
     #: (bytes sent up to and including a chunk, monotonic time it was queued), oldest first, not yet acknowledged
     inflight: collections.deque = field(default_factory=collections.deque)
+    #: view stream -> the width this page shows it at (device pixels), from its ``display`` messages
+    display: dict = field(default_factory=dict)
     last_skip: float = -1e9
     key_asked: dict = field(default_factory=dict)
     #: 0: the full streams; 1: the low tier (a slow link or browser)
@@ -352,6 +354,8 @@ class ConsoleServer:
             sender.cancel()
             if client is self.controller:
                 self._set_controller(None)
+            if client.display:
+                self._display_widths()
         return ws
 
     # -- sessions and control -----------------------------------------------------------------------------------
@@ -435,10 +439,19 @@ class ConsoleServer:
             await client.ws.send_str(
                 json.dumps({"type": "pong", "client_ms": ctl.body["client_ms"], "server_ns": time.time_ns()})
             )
+        elif ctl.type == "display":
+            client.display = {k: v for k, v in ctl.body["streams"].items() if k in p.streams}
+            self._display_widths()
         elif ctl.type == "latency_report":
             for name, ms in ctl.body["streams"].items():
                 if name in self.engine.stats:
                     self.engine.stats[name].browser_latency_ms = round(ms, 2)
+
+    def _display_widths(self) -> None:
+        """Each view stream no wider than the widest page shows it (a page that has not said: its own width)."""
+        for stream in self.engine.producer.streams:
+            widths = [c.display.get(stream) for c in self.clients]
+            self.engine.set_display_width(stream, None if not widths or None in widths else max(widths))
 
     async def _send_loop(self, client: _Client) -> None:
         while True:

@@ -6,7 +6,7 @@ import { Acker, Clock, codecSupported, median, readChunk, socketUrl, unsupported
 
 const clock = new Clock();
 const state = { streams: [], byName: {}, clock, ws: null, hello: null, stats: null, codec: "avc1.42E01F", unsupported: null,
-                takenBytes: 0, flow: null, tier: 0 };
+                takenBytes: 0, flow: null, tier: 0, display: {}, displayTimer: null };
 // A chunk counts as taken once it is decoded and drawn (or left out), not when it arrives: a busy page's decode
 // queue is backlog too (takenBytes: what the acks report).
 const acker = new Acker(send);
@@ -30,7 +30,9 @@ function makeTile(info, index) {
   // drawing scales each frame once, and the page composites no more pixels than the screen shows
   const fit = () => {
     const info = (state.byName[tile.dataset.stream] || { info: first }).info;
-    const k = Math.min(1, (canvas.getBoundingClientRect().width * (window.devicePixelRatio || 1)) / info.width);
+    const shown = canvas.getBoundingClientRect().width * (window.devicePixelRatio || 1);
+    if (info.kind === "view" && shown > 0) reportDisplay(info.name, shown);
+    const k = Math.min(1, shown / info.width);
     const w = Math.max(2, Math.round(info.width * (k > 0 ? k : 1))), h = Math.max(2, Math.round(info.height * w / info.width));
     if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
   };
@@ -43,6 +45,16 @@ function makeTile(info, index) {
   if (!state.unsupported) s.decoder = makeDecoder(s);
   if (tile.classList.contains("novel")) attachDrag(s);
   return s;
+}
+
+// The server encodes each view no wider than the widest page shows it: this page says how wide it shows each
+// (device pixels), a moment after its layout settles.
+function reportDisplay(name, px) {
+  const w = Math.max(16, Math.min(16384, Math.round(px)));
+  if (state.display[name] !== undefined && Math.abs(state.display[name] - w) < 8) return;
+  state.display[name] = w;
+  clearTimeout(state.displayTimer);
+  state.displayTimer = setTimeout(() => send({ type: "display", streams: { ...state.display } }), 300);
 }
 
 // A decoder that fails is closed, and a new one is made at the stream's next key frame (about one a second), never
@@ -246,7 +258,7 @@ function connect() {
     if (typeof ev.data !== "string") { onChunk(ev.data); ack(false); return; }
     const msg = JSON.parse(ev.data);
     if (msg.type === "hello") {
-      state.hello = msg; state.codec = msg.codec;
+      state.hello = msg; state.codec = msg.codec; state.display = {}; // a new session: say every width again
       checkCodec(msg.codec);
       $("tiles").innerHTML = "";
       state.streams = msg.streams.map(makeTile);
