@@ -31,9 +31,8 @@ from teleview.geometry import CameraModel, invert, transform_points
 from teleview.rig import CameraSpec, Rig
 from teleview.sensors import Frame, Sample, Scan, Source
 
-from .ar import grid_map, stereo_anchor, xyz_distance
-from .remote import SPHERE_RADIUS_M, viewpoint_hello
-from .sphere import ProjectionSphere
+from .ar import grid_map, xyz_distance
+from .remote import SPHERE_RADIUS_M, RemoteTask, viewpoint_hello
 
 __all__ = [
     "LiveStereo",
@@ -180,31 +179,6 @@ def nearest_target(vp: LiveViewpoint, points_in_rig: np.ndarray) -> np.ndarray |
     return points_in_rig[idx[np.argmin(np.abs(dist - d2))]].copy()
 
 
-def _anchors(vp, point_in_world) -> dict | None:
-    """Each eye's A1 anchor (offset from its sphere centre, sphere axes) and pixel, or None when not in both."""
-    pl, zl = vp.left.project(np.asarray(point_in_world)[None])
-    pr, zr = vp.right.project(np.asarray(point_in_world)[None])
-    if not (zl[0] > 0 and zr[0] > 0 and vp.left.in_image(pl)[0] and vp.right.in_image(pr)[0]):
-        return None
-    sl = ProjectionSphere(vp.left, SPHERE_RADIUS_M, vp.left.world_from_camera)
-    sr = ProjectionSphere(vp.right, SPHERE_RADIUS_M, vp.right.world_from_camera)
-    try:
-        a = stereo_anchor(sl, sr, pl, pr)
-    except ValueError:
-        return None
-    out = {}
-    for eye, sph, anchor, px in (
-        ("left", sl, a.left_in_world, pl[0]),
-        ("right", sr, a.right_in_world, pr[0]),
-    ):
-        r = sph.world_from_sphere[:3, :3]
-        out[eye] = {
-            "offset_in_sphere_m": np.round(r.T @ (anchor - sph.centre_in_world), 5).tolist(),
-            "pixel": np.round(px, 3).tolist(),
-        }
-    return out
-
-
 class _Metrics:
     targets_reached = 0
 
@@ -316,7 +290,7 @@ class LiveStereo:
         target = nearest_target(vp, pts)
         ar: dict = {"anchors": None, "xyz_m": None, "active": None}
         if target is not None:
-            ar["anchors"] = _anchors(vp, target)
+            ar["anchors"] = RemoteTask.anchors(vp, target)
             ar["xyz_m"] = np.round(xyz_distance(np.eye(4), target), 3).tolist()
             ar["target_in_world"] = np.round(target, 4).tolist()
             ar["active"] = 0
