@@ -45,7 +45,7 @@ import numpy as np
 
 from teleview.rig import Rig, RigError
 
-from .source import Sample, Source
+from .source import Pacer, Sample, Source
 from .types import Frame, Scan, StreamInfo
 
 __all__ = [
@@ -915,7 +915,7 @@ class McapSource(Source):
         self._order = 0
         self._scan_done = False
         self._last_delivered_ns: int | None = None
-        self._pace_origin: tuple[float, int] | None = None
+        self._pacer = Pacer(self.speed)
         # read ahead until the first message so the rig (attachment near the start) is known
         self._fill(until_first_message=True)
         if rig is None and self._rig_text is None:
@@ -1328,14 +1328,7 @@ class McapSource(Source):
             return sample
 
     def _pace(self, t_ns: int) -> None:
-        now = time.perf_counter()
-        if self._pace_origin is None:
-            self._pace_origin = (now, t_ns)
-            return
-        wall0, t0 = self._pace_origin
-        due = wall0 + (t_ns - t0) / 1e9 / self.speed
-        if due > now:
-            time.sleep(due - now)
+        self._pacer.wait(t_ns)
 
     def close(self) -> None:
         for decoder in getattr(self, "_decoders", {}).values():

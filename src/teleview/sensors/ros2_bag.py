@@ -30,7 +30,6 @@ from __future__ import annotations
 import heapq
 import math
 import re
-import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +40,7 @@ from teleview.geometry import CameraModel
 from teleview.rig import CameraSpec, LidarSpec, Rig, RigError
 from teleview.rig.model import MAX_LIDAR_BEAMS, MAX_LIDAR_COLUMNS, MAX_RATE_HZ
 
-from .source import Sample, Source
+from .source import Pacer, Sample, Source
 from .types import Frame, Scan
 
 __all__ = ["Ros2BagSource", "Ros2BagError", "Ros2BagReport", "image_from_ros", "scan_arrays_from_ros"]
@@ -277,7 +276,7 @@ class Ros2BagSource(Source):
         self._pending: list = []
         self._order = 0
         self._seq: Counter = Counter()
-        self._pace_origin: tuple[float, int] | None = None
+        self._pacer = Pacer(self.speed)
 
     # -- opening -----------------------------------------------------------------------------------------------
     def _open(self):
@@ -555,14 +554,7 @@ class Ros2BagSource(Source):
         return sample
 
     def _pace(self, t_ns: int) -> None:
-        now = time.perf_counter()
-        if self._pace_origin is None:
-            self._pace_origin = (now, t_ns)
-            return
-        wall0, t0 = self._pace_origin
-        due = wall0 + (t_ns - t0) / 1e9 / self.speed
-        if due > now:
-            time.sleep(due - now)
+        self._pacer.wait(t_ns)
 
     def rig_mismatch(self) -> list[str]:
         rec = self.recorded_rig

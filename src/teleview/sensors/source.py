@@ -8,15 +8,35 @@ A source owns a :class:`~teleview.rig.Rig` and hands out frames and scans in cap
 from __future__ import annotations
 
 import abc
+import time
 from collections.abc import Iterator
 
 from teleview.rig import Rig
 
 from .types import Frame, Scan, StreamInfo
 
-__all__ = ["Source", "Sample"]
+__all__ = ["Source", "Sample", "Pacer"]
 
 Sample = Frame | Scan
+
+
+class Pacer:
+    """Replay at ``speed`` times real time: :meth:`wait` sleeps until a sample of capture time ``t_ns`` is due,
+    counted from the first sample it was given (wall clock, ``time.perf_counter``)."""
+
+    def __init__(self, speed: float = 1.0):
+        self.speed = float(speed)
+        self._origin: tuple[float, int] | None = None
+
+    def wait(self, t_ns: int) -> None:
+        now = time.perf_counter()
+        if self._origin is None:
+            self._origin = (now, t_ns)
+            return
+        wall0, t0 = self._origin
+        due = wall0 + (t_ns - t0) / 1e9 / self.speed
+        if due > now:
+            time.sleep(due - now)
 
 
 class Source(abc.ABC):
