@@ -14,7 +14,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.errors import FORCE_HELP, fail
+from teleview.cli.errors import FORCE_HELP, fail, require_finite
 
 sync_app = typer.Typer(
     name="sync",
@@ -27,12 +27,6 @@ sync_app = typer.Typer(
 
 def register(app: typer.Typer) -> None:
     app.add_typer(sync_app, name="sync")
-
-
-def _finite(**values: float) -> None:
-    for name, v in values.items():
-        if not math.isfinite(v):
-            fail(f"--{name.replace('_', '-')} must be a finite number, got {v}")
 
 
 def _depth_range(depth_min: float, depth_max: float) -> tuple[float, float] | None:
@@ -69,7 +63,7 @@ def figure_cmd(
         fail(f"--width {width} must be a multiple of 4 (4:3 images)")
     if width > 4096:
         fail(f"--width {width}: at most 4096 pixels (the means are exact over all pixel pairs)")
-    _finite(hfov=hfov, baseline=baseline)
+    require_finite(hfov=hfov, baseline=baseline)
     if not 0 < hfov < 180:
         fail(f"--hfov {hfov}: expected a field of view between 0 and 180 degrees")
     if not 0 < baseline <= 1e3:
@@ -131,7 +125,7 @@ def design_cmd(
     from teleview.sync.design import required_sync
     from teleview.sync.rig_matrix import rig_cameras
 
-    _finite(speed=speed, max_uncertainty=max_uncertainty, max_sync_ms=max_sync_ms)
+    require_finite(speed=speed, max_uncertainty=max_uncertainty, max_sync_ms=max_sync_ms)
     if not 0 <= speed <= 1e3:
         fail(f"--speed must be 0 to 1000 m/s, got {speed}")
     if max_uncertainty <= 0:
@@ -257,7 +251,7 @@ def from_timestamps_cmd(
     from teleview.sync.fromlogs import analyse_logs
     from teleview.sync.timestamps import TimestampError
 
-    _finite(speed=speed, precision=precision, resolution_scale=resolution_scale)
+    require_finite(speed=speed, precision=precision, resolution_scale=resolution_scale)
     if not 0 <= speed <= 1e3:
         fail(f"--speed must be 0 to 1000 m/s, got {speed}")
     if not 0 < precision < 1:
@@ -320,7 +314,7 @@ def optimise_cmd(
 
     from teleview.sync.design import optimise_convergence, pinhole_camera
 
-    _finite(speed=speed, sync_ms=sync_ms, min_overlap=min_overlap, overlap_depth=overlap_depth, hfov=hfov)
+    require_finite(speed=speed, sync_ms=sync_ms, min_overlap=min_overlap, overlap_depth=overlap_depth, hfov=hfov)
     if not 0 <= speed <= 1e3:
         fail(f"--speed must be 0 to 1000 m/s, got {speed}")
     if not 0 <= sync_ms <= 1e5:
