@@ -10,7 +10,7 @@ import socket
 import struct
 import time
 
-__all__ = ["raw_http", "RawWebSocket"]
+__all__ = ["raw_http", "get", "RawWebSocket"]
 
 
 def _read_head(sock: socket.socket) -> tuple[int, dict, bytes]:

@@ -105,15 +105,17 @@ class AccessPolicy:
             return True
         return ip == bind or ip.is_loopback
 
-    def check_host(self, header: str | None) -> str | None:
-        """None when the ``Host`` header is acceptable, else why not."""
+    def check_host(self, header: str | None) -> tuple[int, str] | None:
+        """None when the ``Host`` header is acceptable, else (HTTP status, why not): 400 when it is missing or
+        malformed, 403 when it names a host that is not allowed."""
         if header is None:
-            return "the request has no Host header"
+            return 400, "the request has no Host header"
         parts = _split_host(header)
         if parts is None:
-            return f"malformed Host header {header[:80]!r}"
+            return 400, f"malformed Host header {header[:80]!r}"
         if not self.host_allowed(parts[0]):
-            return f"host {parts[0][:80]!r} is not allowed here (start with --allow-host {parts[0][:80]} to allow it)"
+            name = parts[0][:80]
+            return 403, f"host {name!r} is not allowed here (start with --allow-host {name} to allow it)"
         return None
 
     def check_origin(self, origin: str | None) -> str | None:

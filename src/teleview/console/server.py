@@ -237,9 +237,9 @@ class ConsoleServer:
         headers = request.headers
         if len(headers.getall("Host", [])) > 1 or len(headers.getall("Origin", [])) > 1:
             return self._refuse("malformed", 400, "repeated Host or Origin header")
-        why = self.policy.check_host(headers.get("Host"))
-        if why is not None:
-            return self._refuse("host", 400 if "malformed" in why or "no Host" in why else 403, why)
+        refused = self.policy.check_host(headers.get("Host"))
+        if refused is not None:
+            return self._refuse("host", *refused)
         why = self.policy.check_origin(headers.get("Origin"))
         if why is not None:
             return self._refuse("origin", 403, why)
