@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from teleview.console.engine import ConsoleEngine
+from teleview.console.engine import ConsoleEngine, shrink
 from teleview.sensors import Frame, Scan, Source
 from teleview.sim import SimConfig
 
@@ -71,8 +71,8 @@ def test_each_scan_reaches_the_producer_once(tmp_path):
 
 
 def test_views_are_encoded_no_wider_than_the_pages_show_them():
-    """A page that shows a view at 100 px of its 320 gets it at 100 px (area-averaged: the oracle is cv2.resize
-    INTER_AREA of the producer's image), the pages are told the new size, and without a width it is full size."""
+    """A page that shows a view at 100 px of its 320 gets it at 100 px (made by ``shrink``, tested against OpenCV's
+    area resampling below), the pages are told the new size, and without a width it is full size."""
     import cv2
 
     from teleview.sim import SimSource
@@ -94,11 +94,82 @@ def test_views_are_encoded_no_wider_than_the_pages_show_them():
         t.join(timeout=20)
     assert set(sizes) == {(56, 100)} and changed[0] == "view"
     assert (eng.stats["view"].width, eng.stats["view"].height) == (100, 56)
-    np.testing.assert_array_equal(
-        eng.last_images["view"], cv2.resize(img, (100, 56), interpolation=cv2.INTER_AREA)
-    )
+    np.testing.assert_array_equal(eng.last_images["view"], shrink(img, 100, 56))
     assert "no_such_stream" not in eng._display_w
     eng.set_display_width("view", None)
     assert eng._displayed("view", img) is img  # no page says: full size
     eng.set_display_width("view", 5000)
     assert eng._displayed("view", img) is img  # wider than the view: never scaled up
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(10 * np.log10(255.0**2 / np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)))
+
+
+def test_shrink_matches_opencv_area_resampling_on_a_real_frame(data_dir):
+    """The display shrink against the reference, OpenCV's INTER_AREA, on a real KITTI frame scaled to 1280x720:
+    identical at exactly half size, within 30 dB PSNR at the ratios a page shows (what plain bilinear misses at
+    a quarter size: it skips pixels)."""
+    import cv2
+
+    from teleview.sensors.images import read_image_rgb
+    frame = data_dir / "kitti" / "object" / "image_2" / "000000.png"
+    img = cv2.resize(read_image_rgb(frame), (1280, 720), interpolation=cv2.INTER_CUBIC)
+    np.testing.assert_array_equal(shrink(img, 640, 360), cv2.resize(img, (640, 360), interpolation=cv2.INTER_AREA))
+    for w, h in ((520, 292), (400, 224), (700, 394), (300, 168)):
+        out = shrink(img, w, h)
+        assert out.shape == (h, w, 3) and out.dtype == np.uint8
+        assert _psnr(out, cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)) > 30.0, (w, h)
+    assert shrink(img, 1280, 720) is img
+
+
+def test_shrink_averages_detail_finer_than_the_output_instead_of_aliasing():
+    """A one-pixel checkerboard shrunk 3.2x is an even grey when averaged (the area oracle); a resampler that
+    skips pixels (bilinear alone) shows a pattern of the source's extremes instead."""
+    import cv2
+
+    yy, xx = np.mgrid[0:720, 0:1280]
+    board = np.repeat((((xx + yy) % 2) * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    out = shrink(board, 400, 225)
+    area = cv2.resize(board, (400, 225), interpolation=cv2.INTER_AREA)
+    assert abs(float(out.mean()) - float(area.mean())) < 2.0
+    assert float(out.std()) < 3.0  # grey everywhere
+    assert float(cv2.resize(board, (400, 225), interpolation=cv2.INTER_LINEAR).std()) > 20.0  # the failure it avoids
+
+
+def test_colourise_depth_is_opencvs_jet_map_of_the_inverse_level():
+    """The depth tile's colours against OpenCV's own applyColorMap (JET) of level 255 (1 - d / 30 m), clipped and
+    truncated, unknown depth black (the oracle is the map computed with numpy and OpenCV here)."""
+    import cv2
+
+    from teleview.views.overlay import colourise_depth
+
+    rng = np.random.default_rng(3)
+    depth = (rng.random((90, 160)) * 45).astype(np.float32)
+    depth[rng.random((90, 160)) < 0.2] = 0.0
+    valid = depth > 0
+    level = np.zeros(depth.shape, np.uint8)
+    level[valid] = np.clip(255 * (1.0 - depth[valid] / 30.0), 0, 255).astype(np.uint8)
+    expected = cv2.applyColorMap(level, cv2.COLORMAP_JET)[:, :, ::-1].copy()
+    expected[~valid] = 0
+    got = colourise_depth(depth)
+    assert got.shape == (90, 160, 3) and got.dtype == np.uint8
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(colourise_depth(depth[:, ::2]), expected[:, ::2])  # not contiguous
+
+
+def test_the_full_streams_are_not_encoded_while_no_page_takes_them():
+    """Every page on the low tier (``full_tier`` False, set by the server): a view frame is counted but no full-size
+    encoder is made or fed; once a page is back on the full tier it is."""
+    from teleview.sim import SimSource
+
+    rig = SimSource(SimConfig(seed=0).with_camera_size(64, 36).with_lidar(columns=64), realtime=False).rig
+    eng = ConsoleEngine(_Listed(rig, []), _Recorder(rig), on_chunk=lambda *_: None)
+    img = np.zeros((36, 64, 3), np.uint8)
+    eng.full_tier = False
+    assert eng._publish("view", img, 1, wait=False) is False
+    assert "view" not in eng._encoders and eng.stats["view"].frames == 1
+    eng.full_tier = True
+    assert eng._publish("view", img, 2, wait=False) is True
+    assert "view" in eng._encoders
+    eng.stop()

@@ -146,6 +146,14 @@ def test_a_page_behind_for_long_moves_to_the_low_tier_and_back(monkeypatch):
         now[0] = t
         s._publish("cam", _chunk(False))
     assert c.tier == 1 and s.engine.low_tier and 1.0 <= t <= srv.DOWNGRADE_S + srv.BACKLOG_S + 0.1
+    assert not s.engine.full_tier  # no page takes the full streams: they are not encoded
+    other = _client()
+    s.clients.add(other)
+    s._tiers_changed()
+    assert s.engine.full_tier and s.engine.low_tier  # a second page on the full tier: both are encoded
+    s.clients.discard(other)
+    s._tiers_changed()
+    assert not s.engine.full_tier
     assert ("cam", 1) in s.engine.key_requests or (None, 1) in s.engine.key_requests
     _drain(c.queue, text)
     assert {"type": "tier", "tier": 1} in text
@@ -162,4 +170,4 @@ def test_a_page_behind_for_long_moves_to_the_low_tier_and_back(monkeypatch):
         now[0] += srv.UPGRADE_S / 2
         s._ack(c, f'{{"type": "ack", "bytes": {c.sent_bytes}}}')
         s._publish("cam", _chunk(False), 1)
-    assert c.tier == 0 and not s.engine.low_tier
+    assert c.tier == 0 and not s.engine.low_tier and s.engine.full_tier

@@ -42,7 +42,7 @@ def render(
     from rich.progress import Progress
 
     from teleview.cli.sources_cmd import _open
-    from teleview.console.view_producer import colourise_depth
+    from teleview.views.overlay import colourise_depth
     from teleview.files import check_output, write_text
     from teleview.sensors import Frame, Scan
     from teleview.views import PipelineConfig, ViewPipeline, tune_allocator

@@ -82,6 +82,17 @@ def _even(n: int) -> int:
     return n - (n % 2)
 
 
+def shrink(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``image`` scaled down to ``width`` x ``height`` for display: halved by area averaging while it stays at
+    least twice that size, then bilinear for the ratio left (below 2, so nothing aliases). OpenCV's area
+    resampling at a fractional ratio takes about six times as long for a similar picture."""
+    while image.shape[1] >= 2 * width and image.shape[0] >= 2 * height:
+        image = cv2.resize(image, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    if image.shape[1] == width and image.shape[0] == height:
+        return image
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_LINEAR)
+
+
 class ConsoleEngine:
     """Runs a source and a view producer; ``on_chunk(stream_name, chunk)`` receives every encoded access unit."""
 
@@ -140,6 +151,8 @@ class ConsoleEngine:
         self.on_stream_change: Callable[[str], None] | None = None
         #: while True (a page is on the low tier) every stream is also encoded small, to ``on_low_chunk``
         self.low_tier = False
+        #: while False (every page is on the low tier) the full-size streams are not encoded
+        self.full_tier = True
         self.on_low_chunk: Callable[[str, EncodedChunk], None] | None = None
         self._low: dict[str, H264Encoder] = {}
         #: view stream -> the widest any page shows it at (device pixels); None: its own width
@@ -337,7 +350,7 @@ class ConsoleEngine:
             return False
         st.frames += 1
         st.times.append(time.monotonic())
-        if not self.encode:
+        if not self.encode or not self.full_tier:
             return False
         enc = self._encoders.get(name)
         if enc is None:
@@ -368,7 +381,7 @@ class ConsoleEngine:
             enc = self._low[name] = self._new_encoder(
                 name, lw, lh, low_tier_bitrate_kbit_s(lw, lh, self.bitrate_kbit_s)
             )
-        small = cv2.resize(img, (lw, lh), interpolation=cv2.INTER_AREA)
+        small = shrink(img, lw, lh)
         for chunk in enc.encode(small, self.capture_wall_ns(capture_ns)):
             self.on_low_chunk(name, chunk)
 
@@ -386,7 +399,7 @@ class ConsoleEngine:
             return image
         nw = _even(cap)
         nh = max(2, _even(round(h * nw / w)))
-        return cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+        return shrink(image, nw, nh)
 
     def _resize(self, name: str, width: int, height: int) -> None:
         """Stream ``name`` changed size (a source whose frames carry their own rig): its encoder starts again at

@@ -330,6 +330,7 @@ class ConsoleServer:
         await ws.prepare(request)
         client = _Client(ws, waiting_key=set(self.stream_names))
         self.clients.add(client)
+        self._tiers_changed()
         self.engine.request_key_frame()
         sender = asyncio.create_task(self._send_loop(client))
         try:
@@ -350,7 +351,7 @@ class ConsoleServer:
                     log.info("closed a page's socket: %s", ws.exception())
         finally:
             self.clients.discard(client)
-            self.engine.low_tier = any(c.tier == 1 for c in self.clients)
+            self._tiers_changed()
             sender.cancel()
             if client is self.controller:
                 self._set_controller(None)
@@ -499,8 +500,14 @@ class ConsoleServer:
             client.queue.put_nowait(json.dumps({"type": "tier", "tier": tier}))
         except asyncio.QueueFull:
             pass
-        self.engine.low_tier = any(c.tier == 1 for c in self.clients)
+        self._tiers_changed()
         self.engine.request_key_frame(None, tier)
+
+    def _tiers_changed(self) -> None:
+        """The engine encodes the low tier while a page is on it, and the full tier while a page is on that (or no
+        page is connected)."""
+        self.engine.low_tier = any(c.tier == 1 for c in self.clients)
+        self.engine.full_tier = not self.clients or any(c.tier == 0 for c in self.clients)
 
     def _publish(self, stream: str, chunk: EncodedChunk, tier: int = 0) -> None:
         now = time.monotonic()

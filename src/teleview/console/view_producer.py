@@ -14,12 +14,12 @@ from __future__ import annotations
 import os
 import threading
 
-import cv2
 import numpy as np
 
 from teleview.geometry import as_transform, rotation_x, rotation_z
 from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
+from teleview.views.overlay import colourise_depth
 from teleview.views.pipeline import PipelineConfig, ViewPipeline
 
 __all__ = ["ViewPipelineProducer", "colourise_depth"]
@@ -29,16 +29,6 @@ SCAN_NICE = 10
 
 #: page toggle name -> pipeline stage it switches
 TOGGLES = {"occluder_removal": "occluder", "lidar_filter": "filter", "pierce_removal": "pierce"}
-
-
-def colourise_depth(depth_m: np.ndarray, max_depth_m: float = 30.0) -> np.ndarray:
-    """(H, W) metres to RGB, near = red, far = blue (OpenCV's JET on inverse distance); unknown (0) = black."""
-    valid = depth_m > 0
-    level = np.zeros(depth_m.shape, np.uint8)
-    level[valid] = np.clip(255 * (1.0 - depth_m[valid] / max_depth_m), 0, 255).astype(np.uint8)
-    rgb = cv2.applyColorMap(level, cv2.COLORMAP_JET)[:, :, ::-1].copy()
-    rgb[~valid] = 0
-    return rgb
 
 
 class ViewPipelineProducer:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 __all__ = ["run_in_bands"]
 
-_POOL: ThreadPoolExecutor | None = None
+#: each calling thread has its own band workers: they start from it (its scheduling priority), and one
+#: caller's bands never queue behind another's
+_LOCAL = threading.local()
 
 
 def _bands(n: int, parts: int) -> list[tuple[int, int]]:
@@ -22,10 +25,12 @@ def run_in_bands(kernel, n: int, threads: int, work: int, min_work: int, *args) 
     parts = max(1, min(int(threads), n)) if work >= min_work else 1
     if parts == 1:
         return [kernel(*args, 0, n)]
-    global _POOL
-    if _POOL is None or _POOL._max_workers < parts - 1:
-        _POOL = ThreadPoolExecutor(parts - 1, thread_name_prefix="teleview-bands")
+    pool = getattr(_LOCAL, "pool", None)
+    if pool is None or pool._max_workers < parts - 1:
+        if pool is not None:
+            pool.shutdown(wait=False)
+        pool = _LOCAL.pool = ThreadPoolExecutor(parts - 1, thread_name_prefix="teleview-bands")
     bands = _bands(n, parts)
-    futures = [_POOL.submit(kernel, *args, lo, hi) for lo, hi in bands[1:]]
+    futures = [pool.submit(kernel, *args, lo, hi) for lo, hi in bands[1:]]
     first = kernel(*args, *bands[0])
     return [first] + [f.result() for f in futures]

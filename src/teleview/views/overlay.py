@@ -8,7 +8,7 @@ import numpy as np
 
 from teleview.geometry import CameraModel, transform_points
 
-__all__ = ["project_scan", "draw_points"]
+__all__ = ["project_scan", "draw_points", "colourise_depth"]
 
 
 def project_scan(camera: CameraModel, rig_from_lidar: np.ndarray, points_in_lidar: np.ndarray):
@@ -29,6 +29,32 @@ _JET_RGB = (
     .reshape(-1, 3)[:, ::-1]
     .copy()
 )
+
+
+@numba.njit(cache=True, nogil=True)
+def _colour_depth(depth, lut, max_depth_m, out):  # pragma: no cover - compiled
+    for r in range(depth.shape[0]):
+        for c in range(depth.shape[1]):
+            z = depth[r, c]
+            if z > 0:
+                level = min(max(255.0 - z / max_depth_m * 255.0, 0.0), 255.0)
+                colour = lut[int(level)]
+                out[r, c, 0] = colour[0]
+                out[r, c, 1] = colour[1]
+                out[r, c, 2] = colour[2]
+            else:
+                out[r, c, 0] = 0
+                out[r, c, 1] = 0
+                out[r, c, 2] = 0
+
+
+def colourise_depth(depth_m: np.ndarray, max_depth_m: float = 30.0) -> np.ndarray:
+    """(H, W) metres to RGB by OpenCV's JET map, near = red, far = blue (level 255 (1 - depth / max_depth_m),
+    clipped); unknown (0) = black. The colours of :func:`draw_points`."""
+    depth = np.ascontiguousarray(depth_m, dtype=np.float32)
+    out = np.empty((*depth.shape, 3), np.uint8)
+    _colour_depth(depth, _JET_RGB, float(max_depth_m), out)
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
