@@ -264,14 +264,14 @@ def test_raw_source_bad_input(data_dir, tmp_path):
     lines = stamps.read_text().splitlines()
     stamps.write_text("\n".join([lines[0], "2011-09-26 13:02:26,064785152"]) + "\n")
     with pytest.raises(
-        SensorDataError, match=r"image_02/timestamps\.txt: line 2: expected 'YYYY-MM-DD HH:MM:SS"
+        SensorDataError, match=r"image_02/timestamps\.txt:2: expected 'YYYY-MM-DD HH:MM:SS"
     ):
         KittiRawSource(drive, calib)
     stamps.write_text(lines[0] + "\n")
     with pytest.raises(SensorDataError, match=r"image_02/timestamps\.txt: 1 timestamps for 2 files"):
         KittiRawSource(drive, calib)
     stamps.write_text("2011-02-30 13:02:26.1\n2011-09-26 13:02:26.2\n")
-    with pytest.raises(SensorDataError, match=r"timestamps\.txt: line 1: not a valid date and time"):
+    with pytest.raises(SensorDataError, match=r"timestamps\.txt:1: not a valid date and time"):
         KittiRawSource(drive, calib)
     stamps.write_text("\n".join(lines) + "\n")
     (drive / "velodyne_points" / "data" / "0000000001.bin").write_bytes(b"\0" * 20)
@@ -290,5 +290,5 @@ def test_timestamps_to_integer_ns(tmp_path):
     assert got.dtype == np.int64
     assert got.tolist() == [_ns("2011-09-26 13:02:25.964389445"), _ns("2011-09-26 13:02:26.500000000")]
     path.write_text("")
-    with pytest.raises(SensorDataError, match=r"timestamps\.txt: empty file"):
+    with pytest.raises(SensorDataError, match=r"timestamps\.txt: empty timestamp file"):
         read_kitti_timestamps(path)

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 
 from teleview.geometry import CAMERA_FROM_LIDAR_AXES, CameraModel, invert
-from teleview.views.overlay import draw_points, project_scan
+from teleview.views.overlay import draw_points, scan_pixels
 
 
 def _jet(level: int) -> np.ndarray:
@@ -24,11 +24,11 @@ def test_nearest_point_wins_and_colour_follows_depth():
     assert big.sum(axis=2).astype(bool).sum() == 9  # a 3x3 square
 
 
-def test_project_scan_keeps_points_in_front_and_inside():
+def test_scan_pixels_keeps_points_in_front_and_inside():
     cam = CameraModel("c", 64, 48, np.array([[40.0, 0, 31.5], [0, 40.0, 23.5], [0, 0, 1]]))
     rig_from_lidar = cam.world_from_camera @ CAMERA_FROM_LIDAR_AXES  # lidar co-located, looking the same way
     points = np.array([[5.0, 0.0, 0.0], [-5.0, 0.0, 0.0], [5.0, 50.0, 0.0], [np.nan, 0, 0]], np.float32)
-    uv, depth = project_scan(cam, rig_from_lidar, points)
+    uv, depth = scan_pixels(points, cam, rig_from_lidar)
     np.testing.assert_allclose(uv, [[31.5, 23.5]])  # straight ahead: the principal point
     np.testing.assert_allclose(depth, [5.0])
     assert np.allclose(invert(rig_from_lidar) @ rig_from_lidar, np.eye(4))

@@ -28,7 +28,7 @@ def run_headless(out: Path, frames: int, seed: int = 0, width: int = 1280, heigh
     from rich.progress import Progress
 
     from teleview.sim import SimSource
-    from teleview.views.overlay import draw_points, project_scan
+    from teleview.views.overlay import draw_points, scan_pixels
 
     out.mkdir(parents=True, exist_ok=True)
     drift = _drift(seed, width, height)
@@ -55,7 +55,7 @@ def run_headless(out: Path, frames: int, seed: int = 0, width: int = 1280, heigh
                 continue
             image = sample.image
             if latest_scan is not None:
-                uv, depth = project_scan(rig.camera(sample.camera), rig_from_lidar, latest_scan.points)
+                uv, depth = scan_pixels(latest_scan.points, rig.camera(sample.camera), rig_from_lidar)
                 image = draw_points(image, uv, depth, radius_px=2 if width >= 640 else 1)
                 points_drawn[sample.camera].append(len(uv))
             path = out / f"{sample.camera}_{sample.seq:05d}.png"

@@ -13,7 +13,7 @@ import numpy as np
 
 from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
-from teleview.views.overlay import draw_points, project_scan
+from teleview.views.overlay import draw_points, scan_pixels
 
 __all__ = ["LidarOverlayProducer", "make_producer"]
 
@@ -52,9 +52,7 @@ class LidarOverlayProducer:
             self._scan = scan
         scan = self._scan  # each scan is given once (None: the last one again)
         if scan is not None and self.augmentations["lidar_points"]:
-            uv, depth = project_scan(
-                rig.camera(self.camera), rig.lidars[self.lidar].rig_from_lidar, scan.points
-            )
+            uv, depth = scan_pixels(scan.points, rig.camera(self.camera), rig.lidars[self.lidar].rig_from_lidar)
             image = draw_points(image, uv, depth, radius_px=2)
         return {"lidar_view": image}, {"lidar_overlay_ms": (time.perf_counter() - t0) * 1e3}
 

@@ -51,6 +51,7 @@ __all__ = [
     "KittiRawSource",
     "read_velodyne_bin",
     "read_image_rgb",
+    "parse_kitti_timestamp",
     "read_kitti_timestamps",
 ]
 
@@ -83,33 +84,43 @@ def read_image_rgb(path: str | Path) -> np.ndarray:
     return read(path)
 
 
-def read_kitti_timestamps(path: str | Path) -> np.ndarray:
-    """KITTI raw ``timestamps*.txt`` lines ``YYYY-MM-DD HH:MM:SS.fffffffff`` to int64 ns (clock time read as UTC)."""
+def parse_kitti_timestamp(text: str, where: str = "<string>") -> int:
+    """One KITTI raw timestamp ``YYYY-MM-DD HH:MM:SS.fffffffff`` to integer ns since 1970 (the clock time read as
+    UTC); a :class:`SensorDataError` naming ``where`` otherwise."""
+    s = text.strip()
+    m = _TS.match(s)
+    if not m:
+        raise SensorDataError(f"{where}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff', got {s[:40]!r}")
+    y, mo, d, h, mi, sec = (int(g) for g in m.groups()[:6])
+    try:
+        datetime.datetime(y, mo, d, h, mi, sec)
+    except ValueError as exc:
+        raise SensorDataError(f"{where}: not a valid date and time: {s!r} ({exc})") from None
+    whole = calendar.timegm((y, mo, d, h, mi, sec, 0, 0, 0))
+    return whole * 1_000_000_000 + int((m.group(7) or "0").ljust(9, "0"))
+
+
+def read_kitti_timestamps(path: str | Path, strictly_increasing: bool = False) -> np.ndarray:
+    """KITTI raw ``timestamps*.txt`` (one :func:`parse_kitti_timestamp` line per frame, blank lines ignored) to
+    (N,) int64 ns. ``strictly_increasing``: a line not after the one before is an error too (for measuring sync;
+    replay takes the times as they are). Errors are :class:`SensorDataError` naming the file and line."""
     p = Path(path)
     if not p.is_file():
         raise SensorDataError(
-            f"{p}: file not found (expected KITTI timestamps, one 'YYYY-MM-DD HH:MM:SS.f' a line)"
+            f"{p}: no such timestamp file (expected KITTI lines 'YYYY-MM-DD HH:MM:SS.fffffffff')"
         )
-    out = []
+    out: list[int] = []
     for lineno, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
-        s = line.strip()
-        if not s:
+        if not line.strip():
             continue
-        m = _TS.match(s)
-        if not m:
+        out.append(parse_kitti_timestamp(line, f"{p}:{lineno}"))
+        if strictly_increasing and len(out) > 1 and out[-1] <= out[-2]:
             raise SensorDataError(
-                f"{p}: line {lineno}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff', got {s[:40]!r}"
+                f"{p}:{lineno}: timestamps out of order: {line.strip()!r} is not after the previous line "
+                f"({(out[-1] - out[-2]) / 1e6:+.3f} ms); expected strictly increasing capture times"
             )
-        y, mo, d, h, mi, sec = (int(g) for g in m.groups()[:6])
-        try:
-            datetime.datetime(y, mo, d, h, mi, sec)
-        except ValueError:
-            raise SensorDataError(f"{p}: line {lineno}: not a valid date and time: {s!r}") from None
-        whole = calendar.timegm((y, mo, d, h, mi, sec, 0, 0, 0))
-        frac = (m.group(7) or "0").ljust(9, "0")
-        out.append(whole * 1_000_000_000 + int(frac))
     if not out:
-        raise SensorDataError(f"{p}: empty file (expected one timestamp per frame)")
+        raise SensorDataError(f"{p}: empty timestamp file (expected one timestamp per frame)")
     return np.array(out, dtype=np.int64)
 
 

@@ -16,13 +16,13 @@ A pair's sync error is ``t_second - t_first`` per matched frame (ns); :class:`Pa
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
+
+from teleview.sensors import SensorDataError, kitti
 
 __all__ = [
     "TimestampError",
@@ -33,8 +33,6 @@ __all__ = [
     "read_mcap_capture_times",
     "pair_sync_errors",
 ]
-
-_LINE = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d)(?:\.(\d{1,9}))?$")
 
 #: KITTI raw sensor folders and the timestamp files read from them, by stream name
 KITTI_STREAMS = {
@@ -49,7 +47,7 @@ KITTI_STREAMS = {
 }
 
 
-class TimestampError(ValueError):
+class TimestampError(SensorDataError):
     """A timestamp log is malformed (the message names the file and line)."""
 
 
@@ -108,38 +106,20 @@ class PairSyncError:
 
 
 def parse_kitti_timestamp(text: str, where: str = "<string>") -> int:
-    """``'YYYY-MM-DD HH:MM:SS.fffffffff'`` to integer ns since 1970 (the clock's own zone, read as UTC)."""
-    m = _LINE.match(text.strip())
-    if not m:
-        raise TimestampError(f"{where}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff', got {text.strip()!r}")
+    """``'YYYY-MM-DD HH:MM:SS.fffffffff'`` to integer ns since 1970 (the clock's own zone, read as UTC); the one
+    parser, :func:`teleview.sensors.kitti.parse_kitti_timestamp`, with its errors as :class:`TimestampError`."""
     try:
-        dt = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S").replace(tzinfo=UTC)
-    except ValueError as exc:
-        raise TimestampError(f"{where}: not a valid date and time: {text.strip()!r} ({exc})") from None
-    frac = (m.group(2) or "").ljust(9, "0")
-    return int(dt.timestamp()) * 1_000_000_000 + int(frac or 0)
+        return kitti.parse_kitti_timestamp(text, where)
+    except SensorDataError as exc:
+        raise TimestampError(str(exc)) from None
 
 
 def read_kitti_timestamps(path: str | Path) -> np.ndarray:
     """One KITTI ``timestamps*.txt``: (N,) int64 ns, strictly increasing (else a :class:`TimestampError`)."""
-    p = Path(path)
-    if not p.is_file():
-        raise TimestampError(
-            f"{p}: no such timestamp file (expected KITTI lines 'YYYY-MM-DD HH:MM:SS.fffffffff')"
-        )
-    out = []
-    for i, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
-        if not line.strip():
-            continue
-        out.append(parse_kitti_timestamp(line, f"{p}:{i}"))
-        if len(out) > 1 and out[-1] <= out[-2]:
-            raise TimestampError(
-                f"{p}:{i}: timestamps out of order: {line.strip()!r} is not after the previous line "
-                f"({(out[-1] - out[-2]) / 1e6:+.3f} ms); expected strictly increasing capture times"
-            )
-    if not out:
-        raise TimestampError(f"{p}: empty timestamp file")
-    return np.asarray(out, dtype=np.int64)
+    try:
+        return kitti.read_kitti_timestamps(path, strictly_increasing=True)
+    except SensorDataError as exc:
+        raise TimestampError(str(exc)) from None
 
 
 def read_kitti_timestamp_folder(

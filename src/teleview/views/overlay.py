@@ -8,14 +8,13 @@ import numpy as np
 
 from teleview.geometry import CameraModel, transform_points
 
-__all__ = ["project_scan", "draw_points", "colourise_depth"]
+__all__ = ["scan_pixels", "draw_points", "colourise_depth"]
 
 
-def project_scan(camera: CameraModel, rig_from_lidar: np.ndarray, points_in_lidar: np.ndarray):
-    """Project lidar points into ``camera`` (pose = rig_from_camera).
-
-    Returns (pixels (M, 2) float64, depth_m (M,)) for the points in front of the camera and inside the image.
-    Non-finite points are dropped.
+def scan_pixels(points_in_lidar: np.ndarray, camera: CameraModel, rig_from_lidar: np.ndarray):
+    """Where lidar points fall in ``camera`` (pose = rig_from_camera), as a list for drawing: (pixels (M, 2)
+    float64, depth_m (M,)) of the points in front of the camera and inside the image, every one (no z-buffer;
+    :func:`teleview.depth.project_scan` makes the z-buffered depth image). Non-finite points are dropped.
     """
     p = np.asarray(points_in_lidar, dtype=np.float64)
     p = p[np.all(np.isfinite(p), axis=1)]
