@@ -121,13 +121,15 @@ def test_render_kitti_object_every_view_at_each_frames_size_and_calibration(obje
 
 
 @pytest.mark.data
-def test_render_kitti_raw_drive(data_dir, tmp_path):
+@pytest.mark.parametrize("completion", ["guided", "rings"])
+def test_render_kitti_raw_drive(data_dir, tmp_path, completion):
     drive = _raw_drive(data_dir, tmp_path)
     out = tmp_path / "render"
-    res = _cli("render", f"kitti:{drive},calib={_raw_calib(data_dir)}", "--out", str(out), "-n", "5")
+    spec = f"kitti:{drive},calib={_raw_calib(data_dir)}"
+    res = _cli("render", spec, "--out", str(out), "-n", "5", "--completion", completion)
     assert res.exit_code == 0, res.output
     timing = json.loads((out / "timing.json").read_text())
-    assert timing["frames"] == 2, timing
+    assert timing["frames"] == 2 and timing["completion"] == completion, timing
     for stem in ("00000", "00001"):
         assert cv2.imread(str(out / f"augmented_{stem}.png")).shape == (375, 1242, 3)
         for view in ("novel_behind", "novel_between", "depth"):
@@ -147,6 +149,13 @@ def test_render_of_zero_frames_exits_2_naming_the_source(data_dir, tmp_path):
     assert res.exit_code == 2, res.output
     assert f"{spec}: rendered 0 frames" in res.output and "camera cam2" in res.output
     assert "teleview info" in res.output
+
+
+def test_render_with_an_unknown_completion_is_one_line_naming_the_methods(tmp_path):
+    res = _cli("render", "sim:width=64,height=36", "--out", str(tmp_path / "r"), "--completion", "magic")
+    assert res.exit_code == 2, res.output
+    assert "--completion must be one of guided, ipbasic, rings, got 'magic'" in res.output
+    assert not (tmp_path / "r").exists()
 
 
 def test_render_of_a_source_that_ends_at_once_exits_2(tmp_path):

@@ -27,7 +27,9 @@ def render(
     out: Path = typer.Option(Path("out/render"), "--out", "-o", help="Output folder."),
     frames: int = typer.Option(25, "--frames", "-n", min=1, help="Frames of the augmented camera to render."),
     completion: str = typer.Option(
-        "guided", help="Depth completion: guided (teleview's) or ipbasic (baseline)."
+        "guided",
+        help="Depth completion: guided (colour-guided, the default), rings (in the lidar's beam rings, best "
+        "on sparse real scans; see teleview eval depth) or ipbasic (the IP-Basic baseline).",
     ),
     force: bool = typer.Option(False, "--force", help="Write into an output folder that is not empty."),
 ) -> None:
@@ -42,13 +44,14 @@ def render(
     from rich.progress import Progress
 
     from teleview.cli.sources_cmd import _open
-    from teleview.views.overlay import colourise_depth
+    from teleview.depth.completion import METHODS
     from teleview.files import check_output, write_text
     from teleview.sensors import Frame, Scan
     from teleview.views import PipelineConfig, ViewPipeline, tune_allocator
+    from teleview.views.overlay import colourise_depth
 
-    if completion not in ("guided", "ipbasic"):
-        fail(f"--completion must be guided or ipbasic, got {completion!r}")
+    if completion not in METHODS:
+        fail(f"--completion must be one of {', '.join(METHODS)}, got {completion!r}")
     check_output(out, force=force, inputs=spec_inputs(source), folder=True)
     tune_allocator()
     src = _open(source, None, realtime=False)
