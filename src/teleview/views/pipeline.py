@@ -20,6 +20,12 @@ starts again) and says so in ``counts["rig_changed"]``; a frame of another camer
 out (flag ``other_rig_frame``). A rig of one camera runs every stage: its augmented view is its frame (as it is
 when the rig has no occluder), its depth is completed and its novel views are splatted from that one camera.
 
+On a moving machine give the pipeline an ego-motion (``ViewPipeline(rig, config, ego=EgoMotion(...))``: the
+source's pose stream, or lidar odometry): each scan's points are then moved, per point from its own capture time,
+to the capture time of each camera's frame the scan is projected for (points on an occluder, which moves with the
+machine, stay as measured), and the per-ray temporal filter, which assumes a standing rig, lets a scan taken while
+the machine moves pass as it is (``counts["filter_bypassed_moving"]``).
+
 Bad input never raises in :meth:`ViewPipeline.process`: a missing frame, an empty or non-finite scan, a camera
 the lidar does not see or a stage that fails is reported in ``flags`` and ``counts`` and the rest goes on.
 """
@@ -49,6 +55,7 @@ from teleview.depth import (
 from teleview.depth.gpu import available as gpu_available
 from teleview.depth.gpu import complete as gpu_complete
 from teleview.geometry import CameraModel, invert, look_at, transform_points
+from teleview.motion import EgoMotion, points_at_time
 from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
 
@@ -198,8 +205,19 @@ def _ms(t0: float) -> float:
 class ViewPipeline:
     """All view-generation stages for one rig. Not thread-safe: one caller feeds it frames in time order."""
 
-    def __init__(self, rig: Rig, config: PipelineConfig = PipelineConfig(), warm_up: bool = True) -> None:
+    #: a machine slower than this (m/s, and deg/s of turn) counts as standing: the temporal filter runs
+    STANDING_M_S, STANDING_DEG_S = 0.05, 0.5
+
+    def __init__(
+        self,
+        rig: Rig,
+        config: PipelineConfig = PipelineConfig(),
+        warm_up: bool = True,
+        ego: EgoMotion | None = None,
+    ) -> None:
         self.config = config
+        #: the rig's motion (None: a standing rig); see the module's docstring
+        self.ego = ego
         self.backend = _resolve_backend(config.backend)
         self.enabled: dict[str, bool] = {s: True for s in STAGES}
         self.rig_changes = 0
@@ -254,6 +272,8 @@ class ViewPipeline:
             normalised_grid(spec.model, self._depth_cams[n].height, self._depth_cams[n].width)
         self._scan: Scan | None = None
         self._scan_counts: dict[str, int] = {}
+        #: the ego-motion's trajectory for the current scan's work (None: the rig is taken as standing)
+        self._traj = None
         self._plane: GroundPlane | None = None
         self._work: dict | None = None
         self._work_key: tuple | None = None
@@ -326,6 +346,7 @@ class ViewPipeline:
         """Forget the lidar history (after a seek or a gap in the stream)."""
         self.filter.reset()
         self._scan = None
+        self._traj = None
         self._work = None
         self._work_key = None
         self._dense = {}
@@ -439,18 +460,29 @@ class ViewPipeline:
             )  # kept for the scan: read-only, so its geometry is cached by identity
         return mask_a, _ms(t0)
 
-    def _camera_work(self, name, pts_lidar, times, occ, occ_pts, plane, cur, flags, image=None):
-        """One camera's share of the scan work: projection, pierce-through removal, ground seeds, occluder mask
-        at depth resolution, and with ``image`` (the frame the scan arrived with) the depth completion. Returns
-        (sparse depth or None, mask or None, counts, ms per stage, points removed, (small frame, dense) or None)."""
+    def _camera_work(
+        self, name, pts_lidar, times, occ, occ_pts, plane, cur, flags, image=None, frame_ns=None
+    ):
+        """One camera's share of the scan work: projection (with ``frame_ns``, of the points moved to that time by
+        the ego-motion), pierce-through removal, ground seeds, occluder mask at depth resolution, and with ``image``
+        (the frame the scan arrived with) the depth completion. Returns (sparse depth or None, mask or None,
+        counts, ms per stage, points removed, (small frame, dense) or None)."""
         rig, en, dcam = self.rig, self.enabled, self._depth_cams[name]
         counts: dict[str, int] = {}
         ms = {"project": 0.0, "pierce": 0.0, "ground": 0.0, "occluder": 0.0}
         removed = 0
-        use, tt = pts_lidar, times
+        use, tt, fixed = pts_lidar, times, occ
         if occ is not None and name == self.camera_a:
-            use, tt = pts_lidar[~occ], times[~occ]  # depth of what lies behind the occluder
+            use, tt, fixed = pts_lidar[~occ], times[~occ], None  # depth of what lies behind the occluder
         t0 = time.perf_counter()
+        traj = self._traj
+        if frame_ns is not None and traj is not None and use.shape[0]:
+            moved = self._stage(
+                "motion", flags, points_at_time, use, tt, traj, self.lidar.rig_from_lidar, frame_ns, fixed
+            )
+            if moved is not None:
+                use = moved.astype(np.float32)
+                counts[f"{name}_motion_compensated"] = 1
         proj = self._stage("project", flags, project_scan, use, dcam, self._camera_from_lidar[name], tt)
         ms["project"] += _ms(t0)
         if proj is None:
@@ -510,7 +542,34 @@ class ViewPipeline:
             ms["complete"] = _ms(t0)
         return sparse, mask, counts, ms, removed, completed
 
-    def _scan_work(self, cur: Scan | None, stage_ms: dict[str, float], images: Mapping | None = None) -> dict:
+    def _ego_scan(self, scan: Scan, flags: list[str]) -> bool:
+        """Give the scan to the ego-motion (odometry registers it); whether the machine moves at its time. The
+        trajectory the scan's points are moved with is kept for its work (``_traj``)."""
+        ego = self.ego
+        try:
+            pose = ego.add_scan(scan)
+            traj = ego.trajectory
+        except Exception as exc:  # a live pipeline never dies of one scan
+            self.errors["motion"] = self.errors.get("motion", 0) + 1
+            flags.append(f"motion_failed: {type(exc).__name__}: {exc}")
+            pose, traj = None, None
+        if pose is None or traj is None or len(traj) < 2:
+            self._traj = None
+            flags.append(f"ego_motion_unknown: {ego.source} gives no motion at scan {scan.seq}")
+            return False
+        self._traj = traj
+        v, w = traj.velocity_at(scan.capture_ns)
+        return bool(
+            np.linalg.norm(v) > self.STANDING_M_S or np.degrees(np.linalg.norm(w)) > self.STANDING_DEG_S
+        )
+
+    def _scan_work(
+        self,
+        cur: Scan | None,
+        stage_ms: dict[str, float],
+        images: Mapping | None = None,
+        frame_times: Mapping[str, int] | None = None,
+    ) -> dict:
         """Everything that depends on the scan only (not on the frames): done once per scan and kept.
 
         Rig-frame points, the occluder's points and masks, the ground plane, and per camera the projected,
@@ -566,10 +625,11 @@ class ViewPipeline:
         # per camera (in parallel threads: the kernels release the GIL), and camera A's full-size occluder mask;
         # each camera's depth is completed in the same job, guided by the frame the scan arrived with
         guides = {} if images is None or self.config.depth_per_frame else images
+        at = frame_times if self._traj is not None and cur is not None and frame_times else {}
         jobs = {
             name: (
                 self._camera_work,
-                (name, pts_lidar, times, occ, occ_pts, plane, cur, flags, guides.get(name)),
+                (name, pts_lidar, times, occ, occ_pts, plane, cur, flags, guides.get(name), at.get(name)),
             )
             for name in rig.cameras
         }
@@ -673,6 +733,7 @@ class ViewPipeline:
 
         # frames: keep those of the rig's cameras with the right shape
         images: dict[str, np.ndarray] = {}
+        frame_times: dict[str, int] = {}
         frame_ns = None
         for name, spec in rig.cameras.items():
             fr = frames.get(name) if frames is not None else None
@@ -694,11 +755,19 @@ class ViewPipeline:
             images[name] = img
             if isinstance(fr, Frame):
                 frame_ns = fr.capture_ns if frame_ns is None else max(frame_ns, fr.capture_ns)
+                frame_times[name] = fr.capture_ns
 
         # 1. temporal filter (only when a new scan arrives)
         t0 = time.perf_counter()
+        moving = False
+        if scan is not None and self.ego is not None:
+            moving = self._ego_scan(scan, flags)
         if scan is not None:
-            if en["filter"]:
+            if en["filter"] and moving:  # the filter assumes a standing rig: a scan taken on the move passes
+                self.filter.reset()
+                self._scan = scan
+                self._scan_counts = {"filter_bypassed_moving": 1}
+            elif en["filter"]:
                 fs = self._stage("filter", flags, self.filter.update, scan)
                 if fs is not None:
                     self._scan = fs.scan
@@ -720,7 +789,7 @@ class ViewPipeline:
             flags.append(f"stale_scan: {(frame_ns - cur.capture_ns) / 1e6:.0f} ms old")
         # 2-3. projection, pierce-through removal, ground seeds, occluder masks: once per scan
         self._fresh_smalls = {}
-        work = self._scan_work(cur, stage_ms, images)
+        work = self._scan_work(cur, stage_ms, images, frame_times)
         counts.update(work["counts"])
         flags.extend(work["flags"])
         masks_small: dict[str, np.ndarray] = work["masks_small"]
