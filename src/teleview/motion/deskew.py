@@ -13,6 +13,7 @@ Points on the machine itself (its boom, its bonnet) move with the lidar, not wit
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from teleview.geometry import invert
 from teleview.sensors import Scan
@@ -20,6 +21,16 @@ from teleview.sensors import Scan
 from .trajectory import Trajectory
 
 __all__ = ["points_at_time", "scan_at_time", "deskew_scan"]
+
+
+@njit(cache=True, nogil=True)
+def _move(pts, which, moves, out):  # pragma: no cover - compiled
+    """out[i] = moves[which[i]] applied to pts[i] (rigid 4x4 transforms, float64)."""
+    for i in range(pts.shape[0]):
+        m = moves[which[i]]
+        x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
+        for k in range(3):
+            out[i, k] = m[k, 0] * x + m[k, 1] * y + m[k, 2] * z + m[k, 3]
 
 
 def points_at_time(
@@ -39,16 +50,19 @@ def points_at_time(
         )
     if pts.shape[0] == 0:
         return pts.copy()
-    uniq, inv = np.unique(times, return_inverse=True)
+    steps = np.diff(times)
+    if np.all(steps >= 0):  # a sweep's points in time order (the usual case): runs of equal times, in one pass
+        starts = np.concatenate(([0], np.flatnonzero(steps) + 1))
+        uniq = times[starts]
+        inv = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(times))))
+    else:
+        uniq, inv = np.unique(times, return_inverse=True)
     rig_from_lidar = np.asarray(rig_from_lidar, dtype=np.float64)
     moves = np.einsum(
         "ij,njk,kl->nil", invert(rig_from_lidar), trajectory.relative(int(target_ns), uniq), rig_from_lidar
     )
-    if len(uniq) == 1:
-        out = pts @ moves[0, :3, :3].T + moves[0, :3, 3]
-    else:
-        rot = moves[inv, :3, :3]
-        out = np.einsum("nij,nj->ni", rot, pts) + moves[inv, :3, 3]
+    out = np.empty_like(pts)
+    _move(np.ascontiguousarray(pts), inv.astype(np.int64), np.ascontiguousarray(moves), out)
     if fixed is not None:
         f = np.asarray(fixed, dtype=bool).reshape(-1)
         out[f] = pts[f]
