@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from teleview.rig import Rig
 from teleview.sensors import Frame, Scan, Source, StreamInfo
@@ -103,15 +104,45 @@ BT601_FROM_BT709 = np.linalg.inv(_yuv_to_rgb_matrix(0.299, 0.114)) @ _yuv_to_rgb
 
 def i420_to_rgb(data, width: int, height: int, strides=None, offsets=None, bt709: bool = False) -> np.ndarray:
     """(H, W, 3) uint8 RGB from an I420 buffer (limited range); ``strides``/``offsets`` of the three planes as
-    GStreamer lays them out (default: packed, GStreamer's layout when the width is a multiple of 8). OpenCV converts
-    with the BT.601 matrix; for ``bt709`` (GStreamer's default for HD sizes) the planes are first re-expressed so
-    that BT.601 gives BT.709's colours."""
+    GStreamer lays them out (default: packed, GStreamer's layout when the width is a multiple of 8). BT.601 (SD) by
+    OpenCV; ``bt709`` (GStreamer's default for HD sizes) by the BT.709 matrix in one compiled pass."""
     w, h = int(width), int(height)
     yuv = _packed_i420(data, w, h, strides, offsets)
     if bt709:
-        yuv = _bt601_equivalent(yuv if yuv.flags.writeable else yuv.copy())
-    rgb = cv2.cvtColor(yuv, cv2.COLOR_YUV2RGB_I420)
+        eh, ew = yuv.shape[0] * 2 // 3, yuv.shape[1]
+        chroma = yuv[eh:].reshape(2, eh // 2, ew // 2)
+        rgb = np.empty((eh, ew, 3), np.uint8)
+        _yuv_matrix_to_rgb(yuv[:eh], chroma[0], chroma[1], _BT709, rgb)
+    else:
+        rgb = cv2.cvtColor(yuv, cv2.COLOR_YUV2RGB_I420)
     return rgb if rgb.shape[:2] == (h, w) else np.ascontiguousarray(rgb[:h, :w])
+
+
+#: limited-range (Y - 16, U - 128, V - 128) to RGB, BT.709, in fixed point (1 << 16)
+_BT709 = np.rint(_yuv_to_rgb_matrix(0.2126, 0.0722) * 65536).astype(np.int64)
+
+
+@njit(cache=True, nogil=True)
+def _yuv_matrix_to_rgb(y, u, v, m, out):  # pragma: no cover - compiled
+    """RGB of full-size luma ``y`` and half-size chroma ``u``, ``v`` (each chroma sample shared by its 2x2 block,
+    as OpenCV does), by the 3x3 fixed-point (1 << 16) matrix ``m``, rounded and clipped."""
+    h, w = y.shape
+    for br in range(u.shape[0]):
+        for bc in range(u.shape[1]):
+            uu = np.int64(u[br, bc]) - 128
+            vv = np.int64(v[br, bc]) - 128
+            c0 = m[0, 1] * uu + m[0, 2] * vv + 32768
+            c1 = m[1, 1] * uu + m[1, 2] * vv + 32768
+            c2 = m[2, 1] * uu + m[2, 2] * vv + 32768
+            for r in range(2 * br, min(2 * br + 2, h)):
+                for c in range(2 * bc, min(2 * bc + 2, w)):
+                    yy = m[0, 0] * (np.int64(y[r, c]) - 16)
+                    x0 = (yy + c0) >> 16
+                    x1 = (yy + c1) >> 16
+                    x2 = (yy + c2) >> 16
+                    out[r, c, 0] = 0 if x0 < 0 else (255 if x0 > 255 else x0)
+                    out[r, c, 1] = 0 if x1 < 0 else (255 if x1 > 255 else x1)
+                    out[r, c, 2] = 0 if x2 < 0 else (255 if x2 > 255 else x2)
 
 
 def _bt601_equivalent(yuv: np.ndarray) -> np.ndarray:
