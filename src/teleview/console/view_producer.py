@@ -11,7 +11,6 @@ a newer one replaces it."""
 
 from __future__ import annotations
 
-import os
 import threading
 
 import numpy as np
@@ -21,6 +20,7 @@ from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
 from teleview.views.overlay import colourise_depth
 from teleview.views.pipeline import PipelineConfig, ViewPipeline
+from teleview.workers import LatestWorker
 
 __all__ = ["ViewPipelineProducer", "colourise_depth"]
 
@@ -50,15 +50,12 @@ class ViewPipelineProducer:
         self._bg: ViewPipeline | None = None
         if scan_thread:
             self._bg = ViewPipeline(rig, config or PipelineConfig(), warm_up=False)
-            self._scan_cv = threading.Condition()
-            self._pending: tuple | None = None  # (frames, scan) waiting for the scan thread
-            self._busy = False
+            self._ready_lock = threading.Lock()
             self._ready: dict | None = None  # the scan thread's finished state, for the frame path to adopt
             self._scan_ms: dict[str, float] = {}
-            self._closing = False
             self._bg_lock = threading.Lock()  # the scan thread's pipeline: its work, or a page's change to it
-            self._worker = threading.Thread(target=self._scan_loop, name="teleview-scan", daemon=True)
-            self._worker.start()
+            # a newer scan replaces one still waiting for the scan thread
+            self._worker = LatestWorker(self._scan_work, "teleview-scan", nice=SCAN_NICE)
 
     def _follow_rig(self) -> None:
         """Stream sizes and the novel views' home poses from the pipeline's (current) rig; the page's offsets
@@ -140,42 +137,22 @@ class ViewPipelineProducer:
 
     # -- the scan thread ----------------------------------------------------------------------------------------
     def _submit(self, frames: dict[str, Frame], scan: Scan) -> None:
-        with self._scan_cv:
-            self._pending = (dict(frames), scan)  # a newer scan replaces one still waiting
-            self._scan_cv.notify()
+        self._worker.submit((dict(frames), scan))
 
-    def _scan_loop(self) -> None:
-        bg = self._bg
-        try:  # below the frames and the cameras' forwarding (Linux: a thread's own nice value, inherited by the
-            # pipeline's worker threads this thread starts)
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), SCAN_NICE)
-        except (AttributeError, OSError):
-            pass
-        while True:
-            with self._scan_cv:
-                while self._pending is None and not self._closing:
-                    self._scan_cv.wait()
-                if self._closing:
-                    return
-                (frames, scan), self._pending = self._pending, None
-                self._busy = True
-            try:
-                with self._bg_lock:
-                    res = bg.process(frames, scan)  # the scan's work and, for its frames, the views' geometry
-                    state = bg.handoff()
-                stages = ("filter", "project", "pierce", "ground", "complete")
-                ms = {k: v for k, v in res.stage_ms.items() if k in stages}
-                with self._scan_cv:
-                    self._ready = {"state": state, "ms": ms}
-            finally:
-                with self._scan_cv:
-                    self._busy = False
-                    self._scan_cv.notify_all()
+    def _scan_work(self, item: tuple) -> None:
+        frames, scan = item
+        with self._bg_lock:
+            res = self._bg.process(frames, scan)  # the scan's work and, for its frames, the views' geometry
+            state = self._bg.handoff()
+        stages = ("filter", "project", "pierce", "ground", "complete")
+        ms = {k: v for k, v in res.stage_ms.items() if k in stages}
+        with self._ready_lock:
+            self._ready = {"state": state, "ms": ms}
 
     def _adopt(self) -> dict[str, float]:
         """Take over the scan thread's finished state (its scan, depths and geometry caches), if any; the per-scan
         stage times of the last scan worked on."""
-        with self._scan_cv:
+        with self._ready_lock:
             ready, self._ready = self._ready, None
         if ready is not None:
             self.pipeline.adopt(ready["state"])
@@ -186,12 +163,8 @@ class ViewPipelineProducer:
         """Block until the scan thread has worked on every scan given so far (for tests and lossless runs)."""
         if self._bg is None:
             return True
-        with self._scan_cv:
-            return self._scan_cv.wait_for(lambda: self._pending is None and not self._busy, timeout_s)
+        return self._worker.wait_idle(timeout_s)
 
     def close(self) -> None:
         if self._bg is not None:
-            with self._scan_cv:
-                self._closing = True
-                self._scan_cv.notify_all()
-            self._worker.join(timeout=10)
+            self._worker.close()

@@ -30,6 +30,7 @@ import numpy as np
 from teleview.geometry import CameraModel, invert, transform_points
 from teleview.rig import CameraSpec, Rig
 from teleview.sensors import Frame, Sample, Scan, Source
+from teleview.workers import LatestWorker
 
 from .ar import grid_map, xyz_distance
 from .remote import SPHERE_RADIUS_M, RemoteTask, viewpoint_hello
@@ -353,32 +354,20 @@ class StereoPairSource(Source):
         self.bad = 0
         #: wall time of building each side-by-side frame and its AR state (ms)
         self.render_ms: collections.deque[float] = collections.deque(maxlen=100)
-        self.scans_skipped = 0
-        self._scan_cv = threading.Condition()
-        self._pending: Scan | None = None
-        self._closing = False
-        self._worker = threading.Thread(target=self._depth_loop, name="teleview-immersive-depth", daemon=True)
-        self._worker.start()
+        self._worker = LatestWorker(live.on_scan, "teleview-immersive-depth")
 
-    def _depth_loop(self) -> None:
-        while True:
-            with self._scan_cv:
-                while self._pending is None and not self._closing:
-                    self._scan_cv.wait()
-                if self._closing:
-                    return
-                scan, self._pending = self._pending, None
-            try:
-                self.live.on_scan(scan)
-            except Exception:  # noqa: BLE001 - one bad scan never stops the stream
-                self.bad += 1
+    @property
+    def scans_skipped(self) -> int:
+        """Scans replaced by a newer one before the depth thread got to them."""
+        return self._worker.skipped
+
+    @property
+    def scan_errors(self) -> int:
+        """Scans whose depth and AR placement failed (counted; the stream goes on)."""
+        return self._worker.errors
 
     def _give_scan(self, scan: Scan) -> None:
-        with self._scan_cv:
-            if self._pending is not None:
-                self.scans_skipped += 1
-            self._pending = scan
-            self._scan_cv.notify()
+        self._worker.submit(scan)
 
     @property
     def finished(self) -> bool:  # type: ignore[override]
@@ -419,7 +408,5 @@ class StereoPairSource(Source):
             return Frame(image, "stereo", t_ns, self._seq)
 
     def close(self) -> None:
-        with self._scan_cv:
-            self._closing = True
-            self._scan_cv.notify_all()
+        self._worker.close()
         self.source.close()
