@@ -358,3 +358,21 @@ def test_one_camera_without_an_occluder_gives_every_view(drift):
     # 'between' stands where camera A stands: it sees (nearly) all of A's picture
     assert res.counts["novel_between_holes"] < 0.05 * (W // 2) * (H // 2)
     assert res.counts["novel_behind_holes"] < (W // 2) * (H // 2)
+
+
+def test_reset_forgets_the_scan_and_its_counts(drift):
+    """After reset (a seek, a gap) nothing of the last scan is reported: no points, no filter counts."""
+    p = ViewPipeline(drift.rig, PipelineConfig(), warm_up=False)
+    res = p.process(_frames(drift, 0), drift.lidar_scan(0))
+    assert res.counts["scan_points"] > 0 and "filter_filled" in res.counts
+    p.reset()
+    res = p.process(_frames(drift, 1), None)
+    assert "no_scan" in res.flags and "filter_filled" not in res.counts and res.counts["scan_points"] == 0
+
+
+def test_depth_camera_is_the_size_of_the_depth_images(drift, pipe):
+    res = pipe.process(_frames(drift, 0), drift.lidar_scan(0))
+    for name, depth in res.depths.items():
+        cam = pipe.depth_camera(name)
+        assert depth.shape == (cam.height, cam.width)
+        assert cam.width == round(drift.rig.camera(name).width * PipelineConfig().depth_scale)

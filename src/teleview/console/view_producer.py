@@ -64,7 +64,7 @@ class ViewPipelineProducer:
         self.rig = p.rig
         cam_a = p.rig.camera(p.camera_a)
         self.home = {f"novel_{k}": v.world_from_camera.copy() for k, v in p.novel_cameras.items()}
-        dcam = p._depth_cams[p.camera_a]
+        dcam = p.depth_camera(p.camera_a)
         streams = {"augmented": (cam_a.width, cam_a.height)}
         for name, key in self._novel_key.items():
             c = p.novel_cameras[key]

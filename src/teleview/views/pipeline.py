@@ -312,6 +312,11 @@ class ViewPipeline:
                 return fr.rig
         return self.rig
 
+    def depth_camera(self, name: str) -> CameraModel:
+        """Camera ``name`` at the depth resolution (``depth_scale`` of its own): the size and intrinsics of its
+        entry in :attr:`ViewResult.depths`."""
+        return self._depth_cams[name]
+
     # -- control ----------------------------------------------------------------------------------------------
     def set_novel_pose(
         self, name: str, rig_from_camera: np.ndarray, camera: CameraModel | None = None
@@ -346,6 +351,7 @@ class ViewPipeline:
         """Forget the lidar history (after a seek or a gap in the stream)."""
         self.filter.reset()
         self._scan = None
+        self._scan_counts = {}
         self._traj = None
         self._work = None
         self._work_key = None
