@@ -10,15 +10,19 @@ Accepted forms (see :data:`SPEC_FORMS`)::
     ros2:PATH  or   bag.db3          a ROS 2 bag: its folder, or one .db3 or .mcap file (the rig from camera_info
                                      and /tf_static)
     gst:<pipeline description>       a live GStreamer camera, e.g. gst:videotestsrc pattern=ball
+    display:TOPOLOGY[,node=NAME]     what a transport display node receives (the topology's display node, or
+                                     NAME): the cameras' frames, the lidar scans, the rig from the camera nodes
 
 A rig override (``rig=``, ``--rig rig.toml``) applies to ``mcap`` and ``ros2`` (replaces the rig stored in or built
-from the file) and ``gst`` (the camera's calibration); the simulator and KITTI define their own rigs.
+from the file), ``gst`` (the camera's calibration) and ``display`` (instead of the rig the camera nodes send); the
+simulator and KITTI define their own rigs.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from pathlib import Path
 
 from teleview.rig import Rig
@@ -33,7 +37,12 @@ SPEC_FORMS = (
     "PATH.mcap  or  mcap:PATH  (a teleview MCAP recording)",
     "ros2:PATH  or  PATH.db3  (a ROS 2 bag: its folder, or one .db3 or .mcap file)",
     "gst:<GStreamer source description>  (e.g. gst:videotestsrc pattern=ball, gst:v4l2src device=/dev/video0)",
+    "display:TOPOLOGY.toml[,node=NAME]  (what a transport display node receives; start the camera nodes with "
+    "teleview stream up)",
 )
+
+#: how long a display source waits for the camera nodes to send the rig
+DISPLAY_RIG_WAIT_S = 15.0
 
 _SIM_KEYS = {
     "seed": "int, the scene's random seed",
@@ -188,6 +197,56 @@ def _open_kitti(text: str) -> Source:
     )
 
 
+def _open_display(text: str, rig: Rig | None) -> Source:
+    path_text, _, opt = text.partition(",")
+    node = None
+    if opt.strip():
+        key, _, value = opt.partition("=")
+        if key.strip() != "node" or not value.strip():
+            raise SourceSpecError(f"display:{text}: the one option is node=NAME, got {opt.strip()!r}")
+        node = value.strip()
+    path = Path(path_text.strip()).expanduser()
+    if not path_text.strip():
+        raise SourceSpecError(f"display: needs a topology file, e.g. display:site.toml; {_accepted()}")
+    if not path.is_file():
+        raise SourceSpecError(f"display:{path}: no such topology file")
+    from teleview.transport.nodes import build_node
+    from teleview.transport.topology import load_topology
+
+    topo = load_topology(path)  # a TopologyError (a ValueError) names the file, line and field
+    displays = [n for n, spec in topo.nodes.items() if spec.kind == "display"]
+    if node is None:
+        if len(displays) != 1:
+            raise SourceSpecError(
+                f"display:{path}: {len(displays)} display nodes ({', '.join(displays) or 'none'}); "
+                "name one with ,node=NAME"
+            )
+        node = displays[0]
+    elif node not in displays:
+        raise SourceSpecError(f"display:{path}: no display node {node!r}; its display nodes: {displays}")
+    src = build_node(topo, node, passthrough=True, connect_wait_s=DISPLAY_RIG_WAIT_S)
+    if rig is not None:
+        src.rig = rig
+        return src
+    if src.metadata is None:
+        src.close()
+        raise SourceSpecError(
+            f"display:{path}: no camera node of it has a metadata_port, so none sends the rig (or the scans); "
+            "give the rig with --rig"
+        )
+    deadline = time.monotonic() + DISPLAY_RIG_WAIT_S
+    got = None
+    while got is None and time.monotonic() < deadline:  # ask again: a camera node may still be starting
+        got = src.fetch_rig(timeout_s=min(1.0, max(0.1, deadline - time.monotonic())))
+    if got is None:
+        src.close()
+        raise SourceSpecError(
+            f"display:{path}: node {node!r} got no rig from the camera nodes within {DISPLAY_RIG_WAIT_S:.0f} s "
+            f"(start them first: teleview stream up {path}; or give the rig with --rig)"
+        )
+    return src
+
+
 def open_source(
     spec: str,
     *,
@@ -230,6 +289,8 @@ def open_source(
         if camera is None:
             camera = next(iter(rig.cameras)) if rig is not None and len(rig.cameras) == 1 else "camera"
         return GstCameraSource(rest.strip(), camera_name=camera, rig=rig)
+    if kind_l == "display":
+        return _open_display(rest, rig)
     if kind_l == "ros2" or spec.lower().endswith(".db3"):
         path = Path(rest if kind_l == "ros2" else spec).expanduser()
         if not str(path).strip() or str(path) == ".":
