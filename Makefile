@@ -12,7 +12,7 @@ NATIVE_DIR := src/teleview/transport/native
 NATIVE_PLUGIN := $(NATIVE_DIR)/libgsttvrtpguard.so
 DEMO_ARGS ?=
 # the optional parts (pyproject.toml's extras) the tests need beside the core: all of them
-EXTRAS ?= dev,rerun,calib,parquet
+EXTRAS ?= dev,rerun,calib,parquet,foxglove
 PYTEST_ARGS ?=
 
 APT_PACKAGES := \

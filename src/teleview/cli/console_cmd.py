@@ -34,6 +34,39 @@ def allow_host_option():
     )
 
 
+def foxglove_option():
+    """``--foxglove PORT``, shared by the live console commands."""
+    return typer.Option(
+        None,
+        "--foxglove",
+        metavar="PORT",
+        min=0,
+        max=65535,
+        help="Live: also stream to Foxglove (foxglove.dev), the robotics visualisation app, at ws://HOST:PORT "
+        "(0 = any free port; printed at start): cameras and derived views as video, the lidar as point clouds, "
+        "the rig's frames (/tf) and the console's stats, for Foxglove's 3D, image and plot panels. To watch: "
+        "Foxglove app -> Open connection -> Foxglove WebSocket -> the printed URL. It binds --host like the "
+        "console, with no access token. Needs the foxglove extra: pip install 'teleview[foxglove]'.",
+    )
+
+
+def check_foxglove(foxglove_port: int | None, host: str) -> None:
+    """Before a live command opens its source: the Foxglove SDK is installed (else the one line naming the
+    extra), and a warning when the Foxglove server will be reachable beyond this machine without a token."""
+    if foxglove_port is None:
+        return
+    from teleview.cli.errors import warn
+    from teleview.console.security import is_loopback
+    from teleview.transport.foxglove_live import require_sdk
+
+    require_sdk()
+    if not is_loopback(host):
+        warn(
+            f"--foxglove serves ws://{host}:{foxglove_port or 'PORT'} without an access token (the Foxglove "
+            "WebSocket protocol has none): anyone who can reach this address sees the streams"
+        )
+
+
 def console(
     source: str = typer.Option(
         "sim", "--source", "-s", help="What to show: sim, kitti:PATH, a .mcap recording, gst:<description>."
@@ -61,6 +94,7 @@ def console(
     frames: int = typer.Option(
         25, "--frames", "-n", min=1, help="Headless: frames of the first camera to process."
     ),
+    foxglove: int = foxglove_option(),
     out: Path = typer.Option(Path("out/console"), "--out", "-o", help="Headless: output folder."),
     force: bool = typer.Option(
         False,
@@ -73,6 +107,9 @@ def console(
     from teleview.console.run import run_headless, serve
 
     require_finite(view_rate=view_rate_hz, duration=duration_s)
+    if headless and foxglove is not None:
+        fail("--foxglove serves the live console; --headless writes files instead: use one or the other")
+    check_foxglove(foxglove, host)
     if headless:
         from teleview.cli.errors import spec_inputs
         from teleview.files import check_output
@@ -102,4 +139,8 @@ def console(
         view_rate_hz=view_rate_hz,
         duration_s=duration_s,
         on_url=lambda url: typer.echo(f"teleview console at {url}  (Ctrl-C to stop)"),
+        foxglove_port=foxglove,
+        on_foxglove_url=lambda url: typer.echo(
+            f"Foxglove at {url}  (Foxglove app: Open connection -> Foxglove WebSocket)"
+        ),
     )

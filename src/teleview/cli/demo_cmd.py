@@ -2,8 +2,8 @@
 
 With no arguments it runs the simulated rig in real time behind the operator console at http://127.0.0.1:8080
 (printed, nothing opened), with live rates in the terminal (and in Rerun with ``--rerun-spawn`` where a viewer
-can be spawned) until Ctrl-C. With ``--headless --frames N --out DIR`` it runs
-without any display and writes each camera's frames with the lidar points drawn in, plus ``summary.json``.
+can be spawned, in Foxglove with ``--foxglove PORT``) until Ctrl-C. With ``--headless --frames N --out DIR`` it
+runs without any display and writes each camera's frames with the lidar points drawn in, plus ``summary.json``.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from teleview.cli.console_cmd import allow_host_option, scan_thread_option
+from teleview.cli.console_cmd import allow_host_option, foxglove_option, scan_thread_option
 
 
 def register(app: typer.Typer) -> None:
@@ -50,12 +50,17 @@ def demo(
     ),
     allow_host: list[str] = allow_host_option(),
     scan_thread: bool = scan_thread_option(),
+    foxglove: int = foxglove_option(),
 ) -> None:
     """Run the simulated mine drift: two cameras and a 64-beam lidar, with the boom that occludes camera A."""
     from teleview.cli import demo_run
     from teleview.cli.errors import require_finite
 
     require_finite(duration=duration_s)
+    if headless and foxglove is not None:
+        from teleview.cli.errors import fail
+
+        fail("--foxglove serves the live demo; --headless writes files instead: use one or the other")
 
     if headless:
         from teleview.files import check_output
@@ -79,4 +84,5 @@ def demo(
             token=token,
             allow_hosts=tuple(allow_host or ()),
             scan_thread=scan_thread,
+            foxglove_port=foxglove,
         )

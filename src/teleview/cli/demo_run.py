@@ -134,13 +134,15 @@ def run_live(
     transport: bool = True,
     allow_hosts: tuple[str, ...] = (),
     scan_thread: bool = True,
+    foxglove_port: int | None = None,
 ) -> dict:
     """Run the sim in real time behind the operator console (printed URL, nothing opened), with a live rate table
     in the terminal, until Ctrl-C (or ``duration_s``). With ``transport`` the simulated site runs in its own
     process as a camera node and this process receives it as a display node on loopback (H.264 over RTP, scans
     and rig over Zenoh), as between a site and an operator. ``view_rate_hz`` 0: the derived views follow the
     cameras. ``allow_hosts``: host names the console may be opened at besides its address and localhost.
-    Returns the console's final stats."""
+    ``foxglove_port``: also stream to Foxglove on ws://host:foxglove_port (0: any free port). Returns the
+    console's final stats."""
     from rich.console import Console
     from rich.live import Live
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
@@ -151,6 +153,11 @@ def run_live(
     from teleview.sim import SimSource
 
     check_can_listen(host, port)  # before the site starts: a busy port is said at once
+    if foxglove_port is not None:
+        from teleview.cli.console_cmd import check_foxglove
+
+        check_foxglove(foxglove_port, host)  # the SDK installed, before the site starts
+        check_can_listen(host, foxglove_port)
 
     console = Console()
     first = not kernels_cached()
@@ -216,6 +223,13 @@ def run_live(
     def ready(url: str) -> None:
         progress.stop()
         console.print(f"[bold]teleview console at {url}[/bold]  (open it in a browser)")
+        if foxglove_port is None:
+            live.start()
+
+    def foxglove_ready(url: str) -> None:
+        console.print(
+            f"[bold]Foxglove at {url}[/bold]  (Foxglove app: Open connection -> Foxglove WebSocket)"
+        )
         live.start()
 
     try:
@@ -230,6 +244,8 @@ def run_live(
             duration_s=duration_s,
             on_url=ready,
             on_tick=lambda snap: live.update(table(snap)),
+            foxglove_port=foxglove_port,
+            on_foxglove_url=foxglove_ready,
         )
     finally:
         progress.stop()

@@ -18,7 +18,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 #: The optional parts of teleview (pyproject.toml's extras), by the top-level module a command imports from one:
 #: a command that needs a missing one ends with one line naming the extra to install.
-EXTRAS = {"rerun": "rerun", "pycolmap": "calib", "pyarrow": "parquet"}
+EXTRAS = {"rerun": "rerun", "pycolmap": "calib", "pyarrow": "parquet", "foxglove": "foxglove"}
 
 
 def missing_extra(exc: BaseException) -> tuple[str, str] | None:

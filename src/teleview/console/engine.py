@@ -154,6 +154,8 @@ class ConsoleEngine:
         #: while False (every page is on the low tier) the full-size streams are not encoded
         self.full_tier = True
         self.on_low_chunk: Callable[[str, EncodedChunk], None] | None = None
+        #: called with every scan the source delivers, on the capture thread outside the lock (must not raise)
+        self.on_scan: Callable[[Scan], None] | None = None
         self._low: dict[str, H264Encoder] = {}
         #: view stream -> the widest any page shows it at (device pixels); None: its own width
         self._display_w: dict[str, int | None] = {}
@@ -257,6 +259,8 @@ class ConsoleEngine:
                         self._latest[sample.camera] = sample
                         self._fresh.add(sample.camera)
                     self._cond.notify_all()
+                if isinstance(sample, Scan) and self.on_scan is not None:
+                    self.on_scan(sample)
             if self.lossless:  # a finite source's last frames still get their views
                 self.wait_idle(timeout_s=60.0)
         except Exception as exc:  # a source that dies ends the run; the page shows why

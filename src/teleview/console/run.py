@@ -19,7 +19,7 @@ from .producers import make_producer
 from .security import is_loopback, make_token
 from .server import ConsoleServer
 
-__all__ = ["serve", "run_server", "run_headless"]
+__all__ = ["serve", "run_server", "run_headless", "attach_foxglove"]
 
 
 def run_server(server: ConsoleServer, duration_s: float = 0.0, on_url=print, on_tick=None) -> dict:
@@ -70,13 +70,18 @@ def serve(
     on_tick=None,
     allow_hosts: tuple[str, ...] = (),
     scan_thread: bool = True,
+    foxglove_port: int | None = None,
+    on_foxglove_url=print,
 ) -> dict:
     """Serve ``source`` at http://host:port until Ctrl-C (or ``duration_s``); returns the final stats.
     ``view_rate_hz`` 0: the derived views follow the primary camera's frames (as fast as they can be made).
 
     ``on_url(url)`` is called once the server listens; ``on_tick(snapshot)`` four times a second. ``allow_hosts``:
     host names the page may be opened at besides the bind address and localhost. ``scan_thread``: each scan's work
-    on its own thread, so the views follow the cameras (False: each view waits for its scan's work)."""
+    on its own thread, so the views follow the cameras (False: each view waits for its scan's work).
+    ``foxglove_port``: also serve every stream, the scans, the rig's frames and the stats to Foxglove on a
+    WebSocket at ws://host:foxglove_port (0: any free port; :func:`attach_foxglove`), whose URL goes to
+    ``on_foxglove_url`` right after ``on_url``."""
     if not is_loopback(host) and not token:
         token = make_token()
     tune_allocator()
@@ -87,8 +92,55 @@ def serve(
         view_rate_hz=view_rate_hz,
     )
     server = ConsoleServer(engine, host, port, token, allow_hosts)
+    if foxglove_port is None:
+        return run_server(server, duration_s=duration_s, on_url=on_url, on_tick=on_tick)
+    live = attach_foxglove(server, host, foxglove_port)
 
-    return run_server(server, duration_s=duration_s, on_url=on_url, on_tick=on_tick)
+    def both_urls(url: str) -> None:
+        on_url(url)
+        on_foxglove_url(live.url)
+
+    try:
+        return run_server(server, duration_s=duration_s, on_url=both_urls, on_tick=on_tick)
+    finally:
+        live.close()
+
+
+def attach_foxglove(server: ConsoleServer, host: str, port: int):
+    """Start a Foxglove WebSocket server on ``host``:``port`` (0: any free port) that gets everything ``server``'s
+    engine makes: every stream's H.264 access units (beside the pages), each scan as the source delivers it, the
+    rig's frames and ``server``'s stats. Returns the :class:`~teleview.transport.foxglove_live.FoxgloveLive`
+    (the caller closes it after the server stops). When it cannot start, the engine's source is let go and the
+    error raised (:class:`ListenError` when it cannot listen; ImportError without the ``[foxglove]`` extra)."""
+    from teleview.transport.foxglove_live import FoxgloveListenError, FoxgloveLive
+
+    from .server import ListenError
+
+    engine = server.engine
+    try:
+        live = FoxgloveLive(
+            engine.rig,
+            streams=list(engine.stats),
+            host=host,
+            port=port,
+            stats=server.snapshot,
+            # a client that starts watching a stream gets a key frame now, not at the encoder's next one
+            on_video_subscribe=engine.request_key_frame,
+        )
+    except BaseException as exc:  # the source (a site process, a camera) is let go, not left running
+        engine.stop()
+        if isinstance(exc, FoxgloveListenError):
+            raise ListenError(str(exc)) from None
+        raise
+    to_pages = engine.on_chunk
+
+    def on_chunk(name, chunk) -> None:
+        to_pages(name, chunk)
+        live.publish_chunk(name, chunk)
+
+    engine.on_chunk = on_chunk
+    engine.on_scan = lambda scan: live.publish_scan(scan, engine.capture_wall_ns(scan.capture_ns))
+    return live
 
 
 def run_headless(source: Source, out: Path, frames: int, view_rate_hz: float = 0.0) -> dict:
