@@ -1,9 +1,11 @@
-"""Metadata over Zenoh: the wire format (golden bytes, hand-built from the format in metadata.py's docstring),
-every malformed case with its error, and scans / frame metadata / the rig across a real Zenoh session on loopback,
-also joined with the video stream at a display node."""
+"""Metadata over Zenoh: the wire format against the published Foxglove schema and plain JSON (decoded here with
+the schema's own protobuf classes and the json module, not with teleview's decoder), every malformed case with its
+error, and scans / frame metadata / the rig across a real Zenoh session on loopback, read by teleview and by a
+plain Zenoh subscriber, also joined with the video stream at a display node."""
 
 from __future__ import annotations
 
+import json
 import socket
 import struct
 import time
@@ -12,28 +14,16 @@ import numpy as np
 import pytest
 
 from teleview.sensors import Frame, Scan
-from teleview.transport.metadata import FrameMeta, MetadataError, decode, encode_frame_meta, encode_scan
-
-GOLDEN_HEADER = (
-    b'{"kind":"scan","sensor":"l","seq":3,"capture_ns":10,"arrays":['
-    b'{"name":"points","dtype":"float32","shape":[1,3],"offset":0,"nbytes":12},'
-    b'{"name":"intensity","dtype":"float32","shape":[1],"offset":12,"nbytes":4},'
-    b'{"name":"time_ns","dtype":"int64","shape":[1],"offset":16,"nbytes":8}],"extra":{}}'
-)
-GOLDEN = (
-    b"TVM1"
-    + struct.pack("<I", len(GOLDEN_HEADER))
-    + GOLDEN_HEADER
-    + struct.pack("<3f", 1, 2, 3)
-    + struct.pack("<f", 0.5)
-    + struct.pack("<q", 10)
+from teleview.transport.metadata import (
+    SCAN_ENCODING,
+    FrameMeta,
+    MetadataError,
+    decode,
+    encode_frame_meta,
+    encode_scan,
 )
 
-
-def with_header(old: bytes, new: bytes) -> bytes:
-    """GOLDEN with its header edited (and its length field fixed)."""
-    h = GOLDEN_HEADER.replace(old, new)
-    return b"TVM1" + struct.pack("<I", len(h)) + h + GOLDEN[8 + len(GOLDEN_HEADER) :]
+KEY = "teleview/x/scan/l"
 
 
 def tiny_scan() -> Scan:
@@ -43,15 +33,30 @@ def tiny_scan() -> Scan:
         10,
         3,
         intensity=np.array([0.5], np.float32),
-        time_ns=np.array([10]),
+        time_ns=np.array([12]),
     )
 
 
-def test_transport_metadata_golden_bytes():
-    assert encode_scan(tiny_scan()) == GOLDEN
-    s = decode(GOLDEN)
-    assert (s.lidar, s.seq, s.capture_ns) == ("l", 3, 10)
-    assert s.points.tolist() == [[1, 2, 3]] and s.intensity.tolist() == [0.5] and s.time_ns.tolist() == [10]
+def test_a_scan_is_a_foxglove_point_cloud_and_its_seq_the_attachment():
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    payload, attachment = encode_scan(tiny_scan(), capture_shift_ns=5)
+    msg = PointCloud.FromString(payload)  # the oracle: Foxglove's own schema classes
+    assert msg.frame_id == "l" and (msg.timestamp.seconds, msg.timestamp.nanos) == (0, 15)
+    # PackedElementField numeric types: FLOAT32 = 7, FLOAT64 = 8
+    assert [(f.name, f.offset, f.type) for f in msg.fields] == [
+        ("x", 0, 7),
+        ("y", 4, 7),
+        ("z", 8, 7),
+        ("intensity", 12, 7),
+        ("time_offset_ns", 16, 8),
+    ]
+    assert msg.point_stride == 24 and msg.data == struct.pack("<4fd", 1, 2, 3, 0.5, 2.0)
+    assert json.loads(attachment) == {"seq": 3}
+    s = decode(KEY, payload, attachment)
+    assert (s.lidar, s.seq, s.capture_ns) == ("l", 3, 15)
+    assert s.points.tolist() == [[1, 2, 3]] and s.intensity.tolist() == [0.5] and s.time_ns.tolist() == [17]
+    assert decode(KEY, payload).seq == 0  # a publisher that sends no attachment
 
 
 def test_transport_metadata_scan_round_trip_exact_and_shifted(rng):
@@ -66,37 +71,65 @@ def test_transport_metadata_scan_round_trip_exact_and_shifted(rng):
         beam=(np.arange(n) % 64).astype(np.int16),
         column=(np.arange(n) // 64).astype(np.int16),
     )
-    back = decode(encode_scan(scan, capture_shift_ns=1_000))
-    assert back.capture_ns == scan.capture_ns + 1_000
+    back = decode("teleview/p/scan/lidar", *encode_scan(scan, capture_shift_ns=1_000))
+    assert back.capture_ns == scan.capture_ns + 1_000 and back.seq == 7
     np.testing.assert_array_equal(back.points, scan.points)
     np.testing.assert_array_equal(back.time_ns, scan.time_ns + 1_000)
     np.testing.assert_array_equal(back.beam, scan.beam)
     np.testing.assert_array_equal(back.column, scan.column)
-    meta = decode(encode_frame_meta(FrameMeta("cam_a", 41, 5_000, 40, {"exposure_us": 800})))
+    text = encode_frame_meta(FrameMeta("cam_a", 41, 5_000, 40, {"exposure_us": 800}))
+    assert json.loads(text) == {
+        "camera": "cam_a",
+        "seq": 41,
+        "capture_ns": 5_000,
+        "source_capture_ns": 40,
+        "exposure_us": 800,
+    }
+    meta = decode("teleview/p/frame/cam_a", text)
     assert meta == FrameMeta("cam_a", 41, 5_000, 40, {"exposure_us": 800})
 
 
+def _cloud(**changes) -> bytes:
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    msg = PointCloud.FromString(encode_scan(tiny_scan())[0])
+    if "drop" in changes:
+        del msg.fields[changes["drop"]]
+    if "stride" in changes:
+        msg.point_stride = changes["stride"]
+    if "offset" in changes:
+        msg.fields[0].offset = changes["offset"]
+    return msg.SerializeToString()
+
+
 @pytest.mark.parametrize(
-    "payload,words",
+    "key,payload,attachment,words",
     [
-        (b"RTP!" + GOLDEN[4:], ["not a teleview metadata message", "magic"]),
-        (GOLDEN[:6], ["not a teleview metadata message"]),
-        (GOLDEN[:8] + GOLDEN_HEADER[:20], ["header length", "truncated"]),
-        (GOLDEN[:-3], ["do not fit", "truncated"]),
+        ("teleview/x/blob/l", b"", None, ["not a teleview metadata key"]),
+        ("other/x/scan/l", b"", None, ["not a teleview metadata key"]),
+        (KEY, b"\xff\xff\xff", None, ["scan message", "not a foxglove.PointCloud"]),
+        (KEY, _cloud(drop=2), None, ["lacks x, y, z"]),
+        (KEY, _cloud(stride=7), None, ["not a whole number of 7-byte points"]),
+        (KEY, _cloud(offset=22), None, ["field 'x' at offset 22 does not fit"]),
+        (KEY, _cloud(), b"\xffseq", ["attachment is not JSON"]),
+        (KEY, _cloud(), b'{"seq": "3"}', ["'seq' must be int"]),
+        ("teleview/x/frame/cam", b"{not json", None, ["frame message is not JSON"]),
+        ("teleview/x/frame/cam", b"[1, 2]", None, ["must be a JSON object"]),
+        ("teleview/x/frame/cam", b'{"seq": "1", "capture_ns": 2}', None, ["'seq' must be int"]),
         (
-            GOLDEN[:8] + b"\xff" * len(GOLDEN_HEADER) + GOLDEN[8 + len(GOLDEN_HEADER) :],
-            ["header is not JSON"],
+            "teleview/x/frame/cam",
+            b'{"seq": 1, "capture_ns": 2, "source_capture_ns": 1.5}',
+            None,
+            ["'source_capture_ns'"],
         ),
-        (with_header(b'"seq":3', b'"seq":"x"'), ["'seq' must be int"]),
-        (with_header(b'"int64"', b'"object"'), ["dtype"]),
-        (with_header(b'"kind":"scan"', b'"kind":"blob"'), ["unknown kind 'blob'"]),
-        (with_header(b'"shape":[1,3]', b'"shape":[1,4]'), ["do not fit shape [1, 4]"]),
+        ("teleview/x/rig", b"\xff\xfe", None, ["rig message does not hold a valid rig"]),
+        ("teleview/x/rig", b"[rig]\nname = 3\n", None, ["rig message does not hold a valid rig"]),
     ],
 )
-def test_transport_metadata_malformed_messages_name_the_fault(payload, words):
+def test_transport_metadata_malformed_messages_name_the_fault(key, payload, attachment, words):
     with pytest.raises(MetadataError) as exc:
-        decode(payload, "teleview/x/scan/l")
-    assert str(exc.value).startswith("teleview/x/scan/l:")
+        decode(key, payload, attachment)
+    assert str(exc.value).startswith(f"{key}:")
     for w in words:
         assert w in str(exc.value)
 
@@ -143,11 +176,46 @@ def test_transport_metadata_over_zenoh_loopback(rng):
         assert back is not None and sorted(back.cameras) == ["cam_a", "cam_b"]
         np.testing.assert_array_equal(back.camera("cam_a").K, rig.camera("cam_a").K)
         # a corrupt message on the same key space is counted, not raised
-        pub._put("teleview/t1/scan/lidar", b"garbage")
+        pub._put("teleview/t1/scan/lidar", b"garbage", SCAN_ENCODING)
         assert wait(lambda: sub.bad == 1)
     finally:
         pub.close()
         sub.close()
+
+
+def test_a_plain_zenoh_subscriber_reads_the_scans_with_foxglove_s_schema(rng):
+    """Another tool on the same Zenoh network: it subscribes to the documented key, sees the documented encoding
+    and decodes the payload with Foxglove's protobuf classes alone."""
+    import zenoh
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    from teleview.transport.metadata import MetadataPublisher, zenoh_config
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    pub = MetadataPublisher("t2", listen=[ep])
+    other = zenoh.open(zenoh_config(connect=[ep]))
+    got = []
+    sub = other.declare_subscriber(
+        "teleview/t2/scan/*", lambda s: got.append((str(s.encoding), s.payload.to_bytes()))
+    )
+    try:
+        scan = Scan(rng.normal(size=(500, 3)).astype(np.float32), "lidar", 2_000_000_000, 4)
+        assert wait(lambda: (pub.publish_scan(scan), bool(got))[1])
+        encoding, payload = got[-1]
+        assert encoding == "application/protobuf;foxglove.PointCloud"
+        msg = PointCloud.FromString(payload)
+        assert msg.frame_id == "lidar" and msg.timestamp.seconds == 2 and msg.point_stride == 24
+        xyz = np.frombuffer(
+            msg.data,
+            np.dtype(
+                {"names": ["x", "y", "z"], "formats": ["<f4"] * 3, "offsets": [0, 4, 8], "itemsize": 24}
+            ),
+        )
+        np.testing.assert_array_equal(np.stack([xyz["x"], xyz["y"], xyz["z"]], 1), scan.points)
+    finally:
+        sub.undeclare()
+        other.close()
+        pub.close()
 
 
 def test_transport_display_joins_video_with_metadata_late_start():

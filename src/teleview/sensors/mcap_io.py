@@ -59,6 +59,8 @@ __all__ = [
     "image_topic",
     "video_topic",
     "points_topic",
+    "point_cloud_bytes",
+    "scan_from_point_cloud",
     "IMAGE_FORMATS",
     "calibration_topic",
     "TF_TOPIC",
@@ -177,6 +179,73 @@ def _scan_dtype(with_beam: bool, with_column: bool) -> tuple[np.dtype, list[tupl
     if with_column:
         fields.append(_SCAN_OPTIONAL[1])
     return np.dtype([(n, _NUMERIC[t]) for n, t in fields]), fields
+
+
+def point_cloud_bytes(scan: Scan, capture_ns: int | None = None) -> bytes:
+    """A scan as one serialized ``foxglove.PointCloud`` (protobuf): frame id = the lidar, timestamp = its capture
+    time (``capture_ns`` instead when given), fields x, y, z, intensity (float32), time_offset_ns (float64, each
+    point's time after the timestamp) and, when the scan has them, beam and column (int16). The encoding of scans
+    in recordings and on the transport's metadata channel."""
+    t = scan.capture_ns if capture_ns is None else int(capture_ns)
+    msg = _pb()["foxglove.PointCloud"]()
+    _stamp(msg.timestamp, t)
+    msg.frame_id = scan.lidar
+    msg.pose.orientation.w = 1.0
+    dtype, fields = _scan_dtype(scan.beam is not None, scan.column is not None)
+    arr = np.empty(len(scan), dtype)
+    arr["x"], arr["y"], arr["z"] = scan.points[:, 0], scan.points[:, 1], scan.points[:, 2]
+    arr["intensity"] = scan.intensity
+    arr["time_offset_ns"] = (scan.time_ns - scan.capture_ns).astype(np.float64)
+    if scan.beam is not None:
+        arr["beam"] = scan.beam
+    if scan.column is not None:
+        arr["column"] = scan.column
+    for name, numeric in fields:
+        f = msg.fields.add()
+        f.name, f.offset, f.type = name, dtype.fields[name][1], numeric
+    msg.point_stride = dtype.itemsize
+    msg.data = arr.tobytes()
+    return msg.SerializeToString()
+
+
+def scan_from_point_cloud(data: bytes, lidar: str | None, seq: int, capture_ns: int | None = None) -> Scan:
+    """The Scan in a serialized ``foxglove.PointCloud`` (any field layout with x, y, z; intensity,
+    time_offset_ns, beam and column when present). ``lidar`` None: the message's frame id; ``capture_ns`` None:
+    its timestamp. A malformed message is a McapError saying what is wrong."""
+    from google.protobuf.message import DecodeError
+
+    msg = _pb()["foxglove.PointCloud"]()
+    try:
+        msg.ParseFromString(bytes(data))
+    except DecodeError as exc:
+        raise McapError(f"not a foxglove.PointCloud: {exc}") from None
+    names, formats, offsets = [], [], []
+    for f in msg.fields:
+        if f.type not in _NUMERIC:
+            raise McapError(f"field {f.name!r} has unknown numeric type {f.type}")
+        names.append(f.name)
+        formats.append(_NUMERIC[f.type])
+        offsets.append(f.offset)
+    stride = int(msg.point_stride)
+    if not {"x", "y", "z"} <= set(names):
+        raise McapError(f"point cloud lacks x, y, z fields (has {names})")
+    if len(set(names)) != len(names):
+        raise McapError(f"point cloud names a field twice ({names})")
+    if stride <= 0 or len(msg.data) % stride:
+        raise McapError(f"{len(msg.data)} data bytes are not a whole number of {stride}-byte points")
+    for name, fmt, off in zip(names, formats, offsets, strict=True):
+        if off < 0 or off + np.dtype(fmt).itemsize > stride:
+            raise McapError(f"field {name!r} at offset {off} does not fit a {stride}-byte point")
+    t = msg.timestamp.seconds * 1_000_000_000 + msg.timestamp.nanos if capture_ns is None else int(capture_ns)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": stride})
+    arr = np.frombuffer(msg.data, dtype)
+    pts = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float32)
+    intensity = arr["intensity"].astype(np.float32) if "intensity" in names else None
+    time_ns = t + np.rint(arr["time_offset_ns"]).astype(np.int64) if "time_offset_ns" in names else None
+    beam = arr["beam"].astype(np.int16) if "beam" in names else None
+    column = arr["column"].astype(np.int16) if "column" in names else None
+    name = msg.frame_id if lidar is None else lidar
+    return Scan(pts, name, t, seq, intensity=intensity, time_ns=time_ns, beam=beam, column=column)
 
 
 # -- low-level record framing ----------------------------------------------------------------------------------
@@ -582,25 +651,7 @@ class McapWriter:
             encoder.close()
 
     def _encode_scan(self, scan: Scan) -> bytes:
-        msg = self._pb["foxglove.PointCloud"]()
-        _stamp(msg.timestamp, scan.capture_ns)
-        msg.frame_id = scan.lidar
-        msg.pose.orientation.w = 1.0
-        dtype, fields = _scan_dtype(scan.beam is not None, scan.column is not None)
-        arr = np.empty(len(scan), dtype)
-        arr["x"], arr["y"], arr["z"] = scan.points[:, 0], scan.points[:, 1], scan.points[:, 2]
-        arr["intensity"] = scan.intensity
-        arr["time_offset_ns"] = (scan.time_ns - scan.capture_ns).astype(np.float64)
-        if scan.beam is not None:
-            arr["beam"] = scan.beam
-        if scan.column is not None:
-            arr["column"] = scan.column
-        for name, numeric in fields:
-            f = msg.fields.add()
-            f.name, f.offset, f.type = name, dtype.fields[name][1], numeric
-        msg.point_stride = dtype.itemsize
-        msg.data = arr.tobytes()
-        return msg.SerializeToString()
+        return point_cloud_bytes(scan)
 
     # public
     def write(self, sample: Sample) -> None:
@@ -1273,28 +1324,7 @@ class McapSource(Source):
         return Frame(img, camera, t, seq)
 
     def _decode_scan(self, data: bytes, lidar: str, seq: int, t: int) -> Scan:
-        msg = self._pb["foxglove.PointCloud"]()
-        msg.ParseFromString(data)
-        names, formats, offsets = [], [], []
-        for f in msg.fields:
-            if f.type not in _NUMERIC:
-                raise McapError(f"field {f.name!r} has unknown numeric type {f.type}")
-            names.append(f.name)
-            formats.append(_NUMERIC[f.type])
-            offsets.append(f.offset)
-        stride = int(msg.point_stride)
-        if not {"x", "y", "z"} <= set(names):
-            raise McapError(f"point cloud lacks x, y, z fields (has {names})")
-        if stride <= 0 or len(msg.data) % stride:
-            raise McapError(f"{len(msg.data)} data bytes are not a whole number of {stride}-byte points")
-        dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": stride})
-        arr = np.frombuffer(msg.data, dtype)
-        pts = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float32)
-        intensity = arr["intensity"].astype(np.float32) if "intensity" in names else None
-        time_ns = t + np.rint(arr["time_offset_ns"]).astype(np.int64) if "time_offset_ns" in names else None
-        beam = arr["beam"].astype(np.int16) if "beam" in names else None
-        column = arr["column"].astype(np.int16) if "column" in names else None
-        return Scan(pts, lidar, t, seq, intensity=intensity, time_ns=time_ns, beam=beam, column=column)
+        return scan_from_point_cloud(data, lidar, seq, t)
 
     # -- Source --------------------------------------------------------------------------------------------------------
     def streams(self) -> list[StreamInfo]:

@@ -5,16 +5,19 @@ engine better than an RTP payloader; Zenoh is peer-to-peer without a broker (a c
 connect), has a queryable for "the rig now" so a display started late still gets it, runs over TCP, QUIC or TLS
 with credentials, and ships as one PyPI wheel (``eclipse-zenoh``). GStreamer would need a custom payloader per type.
 
-Key expressions: ``teleview/<prefix>/scan/<lidar>``, ``teleview/<prefix>/frame/<camera>``, ``teleview/<prefix>/rig``.
+Key expressions and encodings (each sample carries its Zenoh encoding, so any Zenoh tool can read them)::
 
-Wire format of one message (all integers little-endian)::
+    teleview/<prefix>/scan/<lidar>     application/protobuf;foxglove.PointCloud   one lidar scan (Foxglove schema)
+    teleview/<prefix>/frame/<camera>   application/json                          one frame's seq and capture times
+    teleview/<prefix>/rig              text/plain;teleview.rig.toml              the rig (a queryable: ask for it)
 
-    b"TVM1" | u32 header length H | H bytes of UTF-8 JSON header | array bytes
-    header = {"kind": "scan"|"frame"|"rig", "sensor": str, "seq": int, "capture_ns": int,
-              "arrays": [{"name", "dtype", "shape", "offset", "nbytes"}...], "extra": {...}}
-
-Offsets are relative to the end of the header. Decoding validates every field and names the message and field
-that is wrong (:class:`MetadataError`); a subscriber counts and drops bad messages, it never raises in a callback.
+A scan is a ``foxglove.PointCloud`` (protobuf, the schema Foxglove and its SDKs publish): frame id = the lidar,
+timestamp = the sweep's capture time on the shared clock, fields x, y, z, intensity (float32), time_offset_ns
+(float64, each point's time after the timestamp), beam and column (int16) when the lidar has them; the scan's seq
+rides in the sample's attachment as JSON ``{"seq": N}`` (0 when absent). A frame is JSON ``{"camera", "seq",
+"capture_ns", "source_capture_ns", ...}`` (integers; more keys are the camera node's extras). The rig is teleview's
+rig TOML (docs/rig-format.md). Decoding validates every field and names the key and field that is wrong
+(:class:`MetadataError`); a subscriber counts and drops bad messages, it never raises in a callback.
 """
 
 from __future__ import annotations
@@ -22,11 +25,8 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import struct
 import threading
 from dataclasses import dataclass, field
-
-import numpy as np
 
 from teleview.rig import Rig
 from teleview.sensors import Scan
@@ -38,6 +38,9 @@ __all__ = [
     "decode",
     "encode_frame_meta",
     "encode_rig",
+    "SCAN_ENCODING",
+    "FRAME_ENCODING",
+    "RIG_ENCODING",
     "MetadataPublisher",
     "MetadataSubscriber",
     "zenoh_config",
@@ -46,10 +49,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("teleview.transport.metadata")
-MAGIC = b"TVM1"
-_DTYPES = {"float32", "float64", "int64", "int32", "int16", "uint8", "uint16"}
-_SCAN_ARRAYS = ("points", "intensity", "time_ns", "beam", "column")
-MAX_HEADER = 1 << 16
 
 
 class MetadataError(ValueError):
@@ -67,125 +66,95 @@ class FrameMeta:
     extra: dict = field(default_factory=dict)
 
 
-def _pack(
-    kind: str, sensor: str, seq: int, capture_ns: int, arrays: dict[str, np.ndarray], extra=None
-) -> bytes:
-    specs, blobs, off = [], [], 0
-    for name, a in arrays.items():
-        a = np.ascontiguousarray(a)
-        if a.dtype.name not in _DTYPES:
-            raise MetadataError(f"array {name!r}: dtype {a.dtype} is not sendable ({sorted(_DTYPES)})")
-        b = a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes()
-        specs.append(
-            {"name": name, "dtype": a.dtype.name, "shape": list(a.shape), "offset": off, "nbytes": len(b)}
-        )
-        blobs.append(b)
-        off += len(b)
-    header = json.dumps(
-        {
-            "kind": kind,
-            "sensor": sensor,
-            "seq": int(seq),
-            "capture_ns": int(capture_ns),
-            "arrays": specs,
-            "extra": extra or {},
-        },
-        separators=(",", ":"),
-    ).encode()
-    return MAGIC + struct.pack("<I", len(header)) + header + b"".join(blobs)
+#: the Zenoh encoding of each kind of message
+SCAN_ENCODING = "application/protobuf;foxglove.PointCloud"
+FRAME_ENCODING = "application/json"
+RIG_ENCODING = "text/plain;teleview.rig.toml"
+_FRAME_INTS = ("seq", "capture_ns", "source_capture_ns")
 
 
-def encode_scan(scan: Scan, capture_shift_ns: int = 0) -> bytes:
-    """A Scan as one message; ``capture_shift_ns`` moves it onto the shared clock (the camera node's offset)."""
-    arrays = {
-        "points": scan.points,
-        "intensity": scan.intensity,
-        "time_ns": scan.time_ns + np.int64(capture_shift_ns),
-    }
-    if scan.beam is not None:
-        arrays["beam"] = scan.beam
-    if scan.column is not None:
-        arrays["column"] = scan.column
-    return _pack("scan", scan.lidar, scan.seq, scan.capture_ns + capture_shift_ns, arrays)
+def encode_scan(scan: Scan, capture_shift_ns: int = 0) -> tuple[bytes, bytes]:
+    """(payload, attachment) of a Scan: a ``foxglove.PointCloud`` and its seq; ``capture_shift_ns`` moves it onto
+    the shared clock (the camera node's offset)."""
+    from teleview.sensors.mcap_io import point_cloud_bytes
+
+    payload = point_cloud_bytes(scan, scan.capture_ns + int(capture_shift_ns))
+    return payload, json.dumps({"seq": int(scan.seq)}).encode()
 
 
 def encode_frame_meta(meta: FrameMeta) -> bytes:
-    return _pack(
-        "frame",
-        meta.camera,
-        meta.seq,
-        meta.capture_ns,
-        {},
-        {"source_capture_ns": int(meta.source_capture_ns), **meta.extra},
-    )
+    extra = {k: v for k, v in meta.extra.items() if k not in ("camera", *_FRAME_INTS)}
+    return json.dumps(
+        {
+            "camera": meta.camera,
+            "seq": int(meta.seq),
+            "capture_ns": int(meta.capture_ns),
+            "source_capture_ns": int(meta.source_capture_ns),
+            **extra,
+        }
+    ).encode()
 
 
 def encode_rig(rig: Rig) -> bytes:
     from teleview.rig.toml_io import rig_to_toml
 
-    return _pack("rig", rig.name, 0, 0, {"toml": np.frombuffer(rig_to_toml(rig).encode(), np.uint8)})
+    return rig_to_toml(rig).encode()
 
 
-def decode(payload: bytes, where: str = "message"):
-    """A Scan, FrameMeta or Rig from one message; MetadataError naming ``where`` and the field when malformed."""
-    p = memoryview(bytes(payload))
-    if len(p) < 8 or bytes(p[:4]) != MAGIC:
-        raise MetadataError(
-            f"{where}: not a teleview metadata message (expected magic {MAGIC!r}, "
-            f"got {bytes(p[:4])!r}, {len(p)} bytes)"
-        )
-    (hl,) = struct.unpack("<I", p[4:8])
-    if hl > MAX_HEADER or 8 + hl > len(p):
-        raise MetadataError(f"{where}: header length {hl} exceeds the message ({len(p)} bytes): truncated?")
+def _kind(key: str) -> tuple[str, str]:
+    """('scan' | 'frame' | 'rig', sensor) from a teleview key expression."""
+    parts = key.split("/")
+    if len(parts) >= 3 and parts[0] == "teleview" and parts[-1] == "rig":
+        return "rig", ""
+    if len(parts) >= 4 and parts[0] == "teleview" and parts[-2] in ("scan", "frame") and parts[-1]:
+        return parts[-2], parts[-1]
+    raise MetadataError(
+        f"{key}: not a teleview metadata key (expected teleview/<prefix>/scan/<lidar>, .../frame/<camera> "
+        "or .../rig)"
+    )
+
+
+def decode(key: str, payload: bytes, attachment: bytes | None = None):
+    """A Scan, FrameMeta or Rig from one sample on ``key`` (its kind is the key's); MetadataError naming the key
+    and the field when malformed."""
+    from teleview.sensors.mcap_io import McapError, scan_from_point_cloud
+
+    kind, sensor = _kind(key)
+    data = bytes(payload)
+    if kind == "scan":
+        seq = 0
+        if attachment:
+            try:
+                seq = json.loads(bytes(attachment).decode()).get("seq", 0)
+            except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+                raise MetadataError(f'{key}: attachment is not JSON {{"seq": N}}') from None
+            if not isinstance(seq, int) or isinstance(seq, bool):
+                raise MetadataError(f"{key}: attachment field 'seq' must be int, got {seq!r}")
+        try:
+            return scan_from_point_cloud(data, sensor, seq)
+        except (McapError, ValueError) as exc:
+            raise MetadataError(f"{key}: scan message: {exc}") from None
+    if kind == "frame":
+        try:
+            h = json.loads(data.decode())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise MetadataError(f"{key}: frame message is not JSON: {exc}") from None
+        if not isinstance(h, dict):
+            raise MetadataError(f"{key}: frame message must be a JSON object, got {type(h).__name__}")
+        for f in _FRAME_INTS[:2]:
+            if not isinstance(h.get(f), int) or isinstance(h.get(f), bool):
+                raise MetadataError(f"{key}: frame field {f!r} must be int, got {h.get(f)!r}")
+        src = h.get("source_capture_ns", h["capture_ns"])
+        if not isinstance(src, int) or isinstance(src, bool):
+            raise MetadataError(f"{key}: frame field 'source_capture_ns' must be int, got {src!r}")
+        extra = {k: v for k, v in h.items() if k not in ("camera", *_FRAME_INTS)}
+        return FrameMeta(sensor, h["seq"], h["capture_ns"], src, extra)
+    from teleview.rig.toml_io import rig_from_toml
+
     try:
-        h = json.loads(bytes(p[8 : 8 + hl]).decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MetadataError(f"{where}: header is not JSON: {exc}") from None
-    for f, t in (("kind", str), ("sensor", str), ("seq", int), ("capture_ns", int), ("arrays", list)):
-        if not isinstance(h.get(f), t):
-            raise MetadataError(f"{where}: header field {f!r} must be {t.__name__}, got {h.get(f)!r}")
-    body = p[8 + hl :]
-    arrays = {}
-    for i, s in enumerate(h["arrays"]):
-        w = f"{where}: array {i} ({s.get('name') if isinstance(s, dict) else s!r})"
-        if not isinstance(s, dict) or s.get("dtype") not in _DTYPES or not isinstance(s.get("shape"), list):
-            raise MetadataError(f"{w}: needs name, dtype in {sorted(_DTYPES)}, shape")
-        dt = np.dtype(s["dtype"]).newbyteorder("<")
-        n = int(np.prod(s["shape"])) * dt.itemsize
-        off, nb = s.get("offset"), s.get("nbytes")
-        if nb != n or not isinstance(off, int) or off < 0 or off + n > len(body):
-            raise MetadataError(
-                f"{w}: {nb} bytes at offset {off} do not fit shape {s['shape']} {s['dtype']} "
-                f"in a body of {len(body)} bytes (truncated?)"
-            )
-        arrays[s["name"]] = (
-            np.frombuffer(body[off : off + n], dt).reshape(s["shape"]).astype(dt.newbyteorder("="))
-        )
-    kind = h["kind"]
-    try:
-        if kind == "scan":
-            if "points" not in arrays:
-                raise MetadataError(f"{where}: scan without 'points'")
-            return Scan(
-                arrays["points"],
-                h["sensor"],
-                h["capture_ns"],
-                h["seq"],
-                **{k: arrays[k] for k in _SCAN_ARRAYS[1:] if k in arrays},
-            )
-        if kind == "frame":
-            extra = dict(h.get("extra") or {})
-            src = extra.pop("source_capture_ns", h["capture_ns"])
-            return FrameMeta(h["sensor"], h["seq"], h["capture_ns"], int(src), extra)
-        if kind == "rig":
-            from teleview.rig.toml_io import rig_from_toml
-
-            return rig_from_toml(arrays["toml"].tobytes().decode(), f"{where} (rig)")
-    except (ValueError, KeyError) as exc:
-        if isinstance(exc, MetadataError):
-            raise
-        raise MetadataError(f"{where}: {kind} message does not hold a valid {kind}: {exc}") from None
-    raise MetadataError(f"{where}: unknown kind {kind!r}; expected 'scan', 'frame' or 'rig'")
+        return rig_from_toml(data.decode(), f"{key} (rig)")
+    except (UnicodeDecodeError, ValueError, KeyError) as exc:
+        raise MetadataError(f"{key}: rig message does not hold a valid rig: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -267,25 +236,28 @@ class MetadataPublisher:
 
     def _on_rig_query(self, query) -> None:
         if self._rig_bytes is not None:
-            query.reply(f"{self.prefix}/rig", self._rig_bytes)
+            import zenoh
 
-    def _put(self, key: str, payload: bytes) -> None:
+            query.reply(f"{self.prefix}/rig", self._rig_bytes, encoding=zenoh.Encoding(RIG_ENCODING))
+
+    def _put(self, key: str, payload: bytes, encoding: str, attachment: bytes | None = None) -> None:
         pub = self._pubs.get(key)
         if pub is None:
             import zenoh
 
             # scans and metadata are few and matter: wait for buffer space rather than drop (Zenoh's put default)
             pub = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
+                key, encoding=zenoh.Encoding(encoding), congestion_control=zenoh.CongestionControl.BLOCK
             )
-        pub.put(payload)
+        pub.put(payload, attachment=attachment)
         self.sent += 1
 
     def publish_scan(self, scan: Scan, capture_shift_ns: int = 0) -> None:
-        self._put(f"{self.prefix}/scan/{scan.lidar}", encode_scan(scan, capture_shift_ns))
+        payload, attachment = encode_scan(scan, capture_shift_ns)
+        self._put(f"{self.prefix}/scan/{scan.lidar}", payload, SCAN_ENCODING, attachment)
 
     def publish_frame(self, meta: FrameMeta) -> None:
-        self._put(f"{self.prefix}/frame/{meta.camera}", encode_frame_meta(meta))
+        self._put(f"{self.prefix}/frame/{meta.camera}", encode_frame_meta(meta), FRAME_ENCODING)
 
     def close(self) -> None:
         try:
@@ -326,7 +298,8 @@ class MetadataSubscriber:
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = decode(sample.payload.to_bytes(), key)
+            att = sample.attachment
+            msg = decode(key, sample.payload.to_bytes(), None if att is None else att.to_bytes())
         except MetadataError as exc:
             self.bad += 1
             log.warning("%s", exc)
@@ -381,7 +354,7 @@ class MetadataSubscriber:
         """Ask the camera nodes for the rig (None when none answers in time)."""
         for reply in self.session.get(f"{self.prefix}/rig", timeout=timeout_s):
             try:
-                msg = decode(reply.ok.payload.to_bytes(), f"{self.prefix}/rig")
+                msg = decode(f"{self.prefix}/rig", reply.ok.payload.to_bytes())
             except (MetadataError, AttributeError) as exc:
                 self.bad += 1
                 log.warning("rig reply: %s", exc)
