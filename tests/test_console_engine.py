@@ -169,7 +169,9 @@ def test_the_full_streams_are_not_encoded_while_no_page_takes_them():
     eng.full_tier = False
     assert eng._publish("view", img, 1, wait=False) is False
     assert "view" not in eng._encoders and eng.stats["view"].frames == 1
-    eng.full_tier = True
+    eng.always_full = True  # another consumer (Foxglove) takes the full streams: encoded whatever the pages do
     assert eng._publish("view", img, 2, wait=False) is True
     assert "view" in eng._encoders
+    eng.always_full, eng.full_tier = False, True
+    assert eng._publish("view", img, 3, wait=False) is True
     eng.stop()

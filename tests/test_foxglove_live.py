@@ -275,12 +275,15 @@ def test_published_video_scans_frames_and_stats_arrive_as_published(rig, rng):
     cloud = client.decode(cloud_msg)
     assert (cloud.frame_id, _t_ns(cloud.timestamp), cloud_msg.log_time_ns) == ("lidar", scan_ns, scan_ns)
     assert (cloud.pose.orientation.w, cloud.pose.position.x) == (1.0, 0.0)  # in the lidar frame itself
+    # the recordings' encoding: x y z intensity float32 (7), each point's time after the timestamp float64 (8)
     assert [(f.name, f.offset, f.type) for f in cloud.fields] == [
-        (n, 4 * i, 7) for i, n in enumerate("x y z intensity".split())
+        *((n, 4 * i, 7) for i, n in enumerate("x y z intensity".split())),
+        ("time_offset_ns", 16, 8),
     ]
     decoded = _points(cloud)
     np.testing.assert_array_equal(np.stack([decoded["x"], decoded["y"], decoded["z"]], axis=1), points)
     np.testing.assert_array_equal(decoded["intensity"], intensity)
+    np.testing.assert_array_equal(decoded["time_offset_ns"], scan.time_ns - scan.capture_ns)
     frames = client.decode(client.on("/tf")[0])
     by_child = {t.child_frame_id: t for t in frames.transforms}
     assert set(by_child) == {"cam_a", "cam_b", "lidar"} and {
@@ -514,7 +517,16 @@ def test_console_serves_every_stream_to_a_foxglove_client_at_the_source_rate(rig
         assert abs(measured[camera] - FPS) <= TOLERANCE * FPS, (camera, measured)
     assert abs(measured["lidar"] - LIDAR_HZ) <= TOLERANCE * LIDAR_HZ, measured
     cloud = client.decode(clouds[-1])
-    assert cloud.frame_id == "lidar" and [f.name for f in cloud.fields] == ["x", "y", "z", "intensity"]
+    names = [f.name for f in cloud.fields]
+    assert cloud.frame_id == "lidar" and names == [
+        "x",
+        "y",
+        "z",
+        "intensity",
+        "time_offset_ns",
+        "beam",
+        "column",
+    ]
     assert 0 < len(cloud.data) // cloud.point_stride <= 64 * 256
     frames = client.decode(client.on("/tf")[0])
     assert {t.child_frame_id for t in frames.transforms} == set(rig.cameras) | set(rig.lidars)

@@ -151,8 +151,10 @@ class ConsoleEngine:
         self.on_stream_change: Callable[[str], None] | None = None
         #: while True (a page is on the low tier) every stream is also encoded small, to ``on_low_chunk``
         self.low_tier = False
-        #: while False (every page is on the low tier) the full-size streams are not encoded
+        #: while False (every page is on the low tier) the full-size streams are not encoded, unless
+        #: ``always_full`` (another consumer of every chunk, such as a Foxglove server, takes them)
         self.full_tier = True
+        self.always_full = False
         self.on_low_chunk: Callable[[str, EncodedChunk], None] | None = None
         #: called with every scan the source delivers, on the capture thread outside the lock (must not raise)
         self.on_scan: Callable[[Scan], None] | None = None
@@ -354,7 +356,7 @@ class ConsoleEngine:
             return False
         st.frames += 1
         st.times.append(time.monotonic())
-        if not self.encode or not self.full_tier:
+        if not self.encode or not (self.full_tier or self.always_full):
             return False
         enc = self._encoders.get(name)
         if enc is None:

@@ -139,6 +139,7 @@ def attach_foxglove(server: ConsoleServer, host: str, port: int):
         live.publish_chunk(name, chunk)
 
     engine.on_chunk = on_chunk
+    engine.always_full = True  # Foxglove takes the full-size streams, whatever tier the pages are on
     engine.on_scan = lambda scan: live.publish_scan(scan, engine.capture_wall_ns(scan.capture_ns))
     return live
 

@@ -60,6 +60,7 @@ __all__ = [
     "video_topic",
     "points_topic",
     "point_cloud_bytes",
+    "point_cloud_schema",
     "scan_from_point_cloud",
     "IMAGE_FORMATS",
     "calibration_topic",
@@ -206,6 +207,12 @@ def point_cloud_bytes(scan: Scan, capture_ns: int | None = None) -> bytes:
     msg.point_stride = dtype.itemsize
     msg.data = arr.tobytes()
     return msg.SerializeToString()
+
+
+def point_cloud_schema() -> bytes:
+    """The ``foxglove.PointCloud`` schema as a serialized protobuf ``FileDescriptorSet`` (what MCAP and the
+    Foxglove WebSocket protocol carry beside :func:`point_cloud_bytes` messages)."""
+    return _descriptor_set(_pb()["foxglove.PointCloud"])
 
 
 def scan_from_point_cloud(data: bytes, lidar: str | None, seq: int, capture_ns: int | None = None) -> Scan:

@@ -10,8 +10,10 @@ topic                        schema                              content
                                                                  novel_behind, ...): ``format`` h264, Annex B,
                                                                  one access unit per message, as encoded for the
                                                                  page; ``frame_id`` = stream; timestamp = capture
-``/<lidar>/points``          ``foxglove.PointCloud``             x, y, z, intensity (float32, 16 bytes a point)
-                                                                 in the lidar frame (``frame_id`` = lidar)
+``/<lidar>/points``          ``foxglove.PointCloud``             the recordings' encoding: x, y, z, intensity
+                                                                 (float32), time_offset_ns (float64), beam and
+                                                                 column (int16) when the lidar has them, in the
+                                                                 lidar frame (``frame_id`` = lidar)
 ``/tf``                      ``foxglove.FrameTransforms``        ``rig`` to every camera and lidar; sent when a
                                                                  client subscribes and once a second
 ``/teleview/stats``          JSON                                the console's stats panel, once a second
@@ -39,9 +41,14 @@ import time
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from teleview.sensors.mcap_io import ROOT_FRAME, TF_TOPIC, points_topic, video_topic
+from teleview.sensors.mcap_io import (
+    ROOT_FRAME,
+    TF_TOPIC,
+    point_cloud_bytes,
+    point_cloud_schema,
+    points_topic,
+    video_topic,
+)
 
 if TYPE_CHECKING:
     from teleview.rig import Rig
@@ -118,7 +125,7 @@ class FoxgloveLive:
         backlog_messages: int = BACKLOG_MESSAGES,
     ):
         import foxglove
-        from foxglove.channels import CompressedVideoChannel, FrameTransformsChannel, PointCloudChannel
+        from foxglove.channels import CompressedVideoChannel, FrameTransformsChannel
 
         self.rig = rig
         self.host = host
@@ -126,7 +133,6 @@ class FoxgloveLive:
         self._on_video_subscribe = on_video_subscribe
         self._tick_s = float(tick_s)
         self._video_channel = CompressedVideoChannel
-        self._points_channel = PointCloudChannel
         self._lock = threading.Lock()
         self._published: collections.Counter = collections.Counter()
         self._bad: collections.Counter = collections.Counter()
@@ -186,8 +192,18 @@ class FoxgloveLive:
             with self._lock:
                 ch = self._points.get(lidar)
                 if ch is None:
-                    ch = self._points[lidar] = self._points_channel(
-                        points_topic(lidar), context=self._context, metadata={"teleview.lidar": lidar}
+                    from foxglove import Channel, Schema
+
+                    # the scans' one encoding (recordings and the transport's metadata use it too)
+                    schema = Schema(
+                        name="foxglove.PointCloud", encoding="protobuf", data=point_cloud_schema()
+                    )
+                    ch = self._points[lidar] = Channel(
+                        points_topic(lidar),
+                        schema=schema,
+                        message_encoding="protobuf",
+                        context=self._context,
+                        metadata={"teleview.lidar": lidar},
                     )
         return ch
 
@@ -243,8 +259,9 @@ class FoxgloveLive:
         return self._sent(topic)
 
     def publish_scan(self, scan: Scan, capture_ns: int | None = None) -> bool:
-        """One lidar sweep as ``foxglove.PointCloud`` on ``/<lidar>/points``: x, y, z and intensity (float32) in
-        the lidar frame. ``capture_ns``: its time on the wall clock (default: the scan's own ``capture_ns``)."""
+        """One lidar sweep as ``foxglove.PointCloud`` on ``/<lidar>/points`` in the lidar frame (the recordings'
+        encoding, :func:`~teleview.sensors.mcap_io.point_cloud_bytes`). ``capture_ns``: its time on the wall clock
+        (default: the scan's own ``capture_ns``)."""
         if self._closed:
             return False
         lidar = getattr(scan, "lidar", None)
@@ -253,38 +270,8 @@ class FoxgloveLive:
             ch = self._points_for(str(scan.lidar))
             if not ch.has_sinks():
                 return False
-            from foxglove.messages import (
-                PackedElementField,
-                PackedElementFieldNumericType,
-                PointCloud,
-                Pose,
-                Quaternion,
-                Vector3,
-            )
-
-            points = np.asarray(scan.points, dtype=np.float32)
-            if points.ndim != 2 or points.shape[1] != 3:
-                raise ValueError(f"points must be (N, 3), got shape {points.shape}")
-            columns = [points]
-            names = ["x", "y", "z"]
-            intensity = getattr(scan, "intensity", None)
-            if intensity is not None:
-                intensity = np.asarray(intensity, dtype=np.float32)
-                if intensity.shape != (len(points),):
-                    raise ValueError(f"intensity must be ({len(points)},), got shape {intensity.shape}")
-                columns.append(intensity[:, None])
-                names.append("intensity")
-            packed = np.ascontiguousarray(np.hstack(columns), dtype="<f4")
-            f32 = PackedElementFieldNumericType.Float32
             t_ns = int(scan.capture_ns if capture_ns is None else capture_ns)
-            msg = PointCloud(
-                timestamp=_stamp(t_ns),
-                frame_id=str(scan.lidar),
-                pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
-                point_stride=4 * len(names),
-                fields=[PackedElementField(name=n, offset=4 * i, type=f32) for i, n in enumerate(names)],
-                data=packed.tobytes(),
-            )
+            msg = point_cloud_bytes(scan, t_ns)
             ch.log(msg, log_time=t_ns)
         except Exception as exc:
             return self._dropped(topic, "scan", exc)
