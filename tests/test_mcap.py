@@ -51,8 +51,8 @@ class TinySource(Source):
         self.rig = tiny_rig()
         self.n_points, self.noise, self.endless = n_points, noise_images, endless
         self._rng = np.random.default_rng(7)
-        self.samples = [] if endless else [self._make(i) for i in range(2 * n_frames)]
-        self.samples = [s for s in self.samples if s is not None]
+        self.listed = [] if endless else [self._make(i) for i in range(2 * n_frames)]
+        self.listed = [s for s in self.listed if s is not None]
         self._i = 0
 
     def _make(self, k: int) -> Frame | Scan | None:
@@ -83,11 +83,11 @@ class TinySource(Source):
                 s = self._make(self._i)
                 self._i += 1
             return s
-        if self._i >= len(self.samples):
+        if self._i >= len(self.listed):
             self.finished = True
             return None
         self._i += 1
-        return self.samples[self._i - 1]
+        return self.listed[self._i - 1]
 
 
 def assert_same(a, b) -> None:
@@ -104,8 +104,8 @@ def recording(tmp_path_factory) -> tuple[Path, list]:
     path = tmp_path_factory.mktemp("mcap") / "tiny.mcap"
     src = TinySource()
     stats = record(src, path, image_format="png")
-    assert stats.total == len(src.samples) == 15
-    return path, src.samples
+    assert stats.total == len(src.listed) == 15
+    return path, src.listed
 
 
 def test_round_trip_png_is_exact_and_restores_rig(recording):
@@ -130,7 +130,7 @@ def test_jpeg_images_equal_opencv_decode_of_opencv_encode(tmp_path):
     src = TinySource(n_frames=3, noise_images=True)
     record(src, tmp_path / "j.mcap", image_format="jpeg", jpeg_quality=85)
     frames = [s for s in McapSource(tmp_path / "j.mcap") if isinstance(s, Frame)]
-    originals = [s for s in src.samples if isinstance(s, Frame)]
+    originals = [s for s in src.listed if isinstance(s, Frame)]
     for a, b in zip(originals, frames, strict=True):
         ok, buf = cv2.imencode(
             ".jpg", cv2.cvtColor(a.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85]

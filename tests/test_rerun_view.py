@@ -72,8 +72,8 @@ def test_rrd_holds_rig_images_and_scans_in_their_frames(tmp_path):
     )
     assert lid["static:ViewCoordinates:xyz"] == [[FLU]]
 
-    frames = [s for s in src.samples if isinstance(s, Frame)]
-    scans = [s for s in src.samples if isinstance(s, Scan)]
+    frames = [s for s in src.listed if isinstance(s, Frame)]
+    scans = [s for s in src.listed if isinstance(s, Scan)]
     assert len(image["Image:buffer"]) == len(frames)
     np.testing.assert_array_equal(
         np.frombuffer(bytes(image["Image:buffer"][3][0]), np.uint8).reshape(48, 64, 3), frames[3].image
@@ -93,9 +93,9 @@ def test_rrd_holds_rig_images_and_scans_in_their_frames(tmp_path):
 
 def test_rig_clock_from_zero_gives_a_duration_timeline(tmp_path):
     src = TinySource(n_frames=2)
-    src.samples = [
-        Frame(s.image, s.camera, s.capture_ns - TinySource().samples[0].capture_ns, s.seq)
-        for s in src.samples
+    src.listed = [
+        Frame(s.image, s.camera, s.capture_ns - TinySource().listed[0].capture_ns, s.seq)
+        for s in src.listed
         if isinstance(s, Frame)
     ]
     rrd = tmp_path / "zero.rrd"

@@ -320,19 +320,16 @@ def measure_rates(src, *, samples: int, seconds: float, should_stop=None) -> dic
     arrivals: dict[str, list[float]] = {n: [] for n in names}
     start = time.perf_counter()
     t0 = None  # the window starts at the first sample (start-up and JIT warm-up excluded), 30 s to get one
-    while True:
+
+    def done() -> bool:
         now = time.perf_counter()
         if (t0 is None and now - start > seconds + 30.0) or (t0 is not None and now - t0 >= seconds):
-            break
+            return True
         if should_stop is not None and should_stop():
-            break
-        if names and all(len(times[n]) >= samples for n in names):
-            break
-        sample = src.read(timeout_s=0.5)
-        if sample is None:
-            if src.finished:
-                break
-            continue
+            return True
+        return bool(names) and all(len(times[n]) >= samples for n in names)
+
+    for sample in src.samples(should_stop=done, read_timeout_s=0.5):
         if t0 is None:
             t0 = time.perf_counter()
         times.setdefault(sample.sensor, []).append(sample.capture_ns)

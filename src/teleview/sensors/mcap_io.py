@@ -816,30 +816,19 @@ def record(
 
             worker = threading.Thread(target=drain, name="mcap-writer", daemon=True)
             worker.start()
-        taken, first_ns = 0, None
         try:
-            while not failure:
-                if max_samples is not None and taken >= max_samples:
-                    break
-                if should_stop is not None and should_stop():
-                    break
-                sample = source.read(timeout_s=read_timeout_s)
-                if sample is None:
-                    if source.finished:
-                        break
-                    continue
-                if (
-                    duration_s is not None
-                    and first_ns is not None
-                    and sample.capture_ns - first_ns >= duration_s * 1e9
-                ):
-                    break
-                first_ns = sample.capture_ns if first_ns is None else first_ns
-                taken += 1
+            for sample in source.samples(
+                max_samples=max_samples,
+                duration_s=duration_s,
+                should_stop=should_stop,
+                read_timeout_s=read_timeout_s,
+            ):
                 if pending is None:
                     write(sample)
                 else:
                     pending.put(sample)
+                if failure:
+                    break
         finally:
             if pending is not None:
                 pending.put(None)

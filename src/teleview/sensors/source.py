@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import abc
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from teleview.rig import Rig
 
@@ -58,6 +58,36 @@ class Source(abc.ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release files, devices and pipelines. Safe to call twice."""
+
+    def samples(
+        self,
+        *,
+        max_samples: int | None = None,
+        duration_s: float | None = None,
+        should_stop: Callable[[], bool] | None = None,
+        read_timeout_s: float = 1.0,
+    ) -> Iterator[Sample]:
+        """The samples in capture-time order until the source ends, ``max_samples`` (frames and scans together)
+        have been given, a sample comes ``duration_s`` or more of capture time after the first (not given), or
+        ``should_stop()`` (asked before each read, at least every ``read_timeout_s``) says so."""
+        taken, first_ns = 0, None
+        while max_samples is None or taken < max_samples:
+            if should_stop is not None and should_stop():
+                return
+            sample = self.read(timeout_s=read_timeout_s)
+            if sample is None:
+                if self.finished:
+                    return
+                continue
+            if (
+                duration_s is not None
+                and first_ns is not None
+                and sample.capture_ns - first_ns >= duration_s * 1e9
+            ):
+                return
+            first_ns = sample.capture_ns if first_ns is None else first_ns
+            taken += 1
+            yield sample
 
     def __iter__(self) -> Iterator[Sample]:
         while True:

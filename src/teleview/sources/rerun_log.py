@@ -267,19 +267,9 @@ def log_source(
 ) -> ViewStats:
     """Log ``source``'s rig, then its samples until it ends, ``max_samples``, or ``duration_s`` of capture time."""
     logger = RerunLogger(rec, source.rig, **logger_options)
-    while True:
-        if max_samples is not None and logger.stats.total >= max_samples:
-            break
-        if should_stop is not None and should_stop():
-            break
-        sample = source.read(timeout_s=read_timeout_s)
-        if sample is None:
-            if source.finished:
-                break
-            continue
-        first = logger.stats.first_ns
-        if duration_s is not None and first is not None and sample.capture_ns - first >= duration_s * 1e9:
-            break
+    for sample in source.samples(
+        max_samples=max_samples, duration_s=duration_s, should_stop=should_stop, read_timeout_s=read_timeout_s
+    ):
         logger.log(sample)
         if on_sample is not None:
             on_sample(sample, logger.stats)
