@@ -104,8 +104,8 @@ def test_demo_path_through_the_transport_delivers_frames_scans_and_the_rig():
     loopback (RTP, Zenoh); the cameras' H.264 is also handed over as it arrived, for the page."""
     import time
 
-    from teleview.cli.demo_transport import TransportedSource
     from teleview.sensors import Frame, Scan
+    from teleview.sources.transported import TransportedSource
 
     src = TransportedSource("sim:seed=1,width=320,height=180,columns=256,realtime=true", ["cam_a", "cam_b"])
     chunks = []

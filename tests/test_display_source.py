@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from teleview.cli.demo_transport import demo_topology
 from teleview.sensors import Frame, Scan
 from teleview.sources import SourceSpecError, open_source
+from teleview.sources.transported import demo_topology
 
 
 @pytest.fixture

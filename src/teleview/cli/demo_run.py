@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from teleview.sensors import Frame, Scan, Source
+from teleview.sensors import Frame, Scan
 
 
 def _drift(seed: int, width: int, height: int):
@@ -84,43 +84,6 @@ def run_headless(out: Path, frames: int, seed: int = 0, width: int = 1280, heigh
     return summary
 
 
-class _RerunTee(Source):
-    """Passes a source through, logging every sample to a spawned Rerun viewer on the way. What else the inner
-    source offers (the transport's encoded passthrough) is the inner source's."""
-
-    def __init__(self, inner: Source):
-        from teleview.sources.rerun_log import RerunLogger, open_recording
-
-        self.inner, self.rig = inner, inner.rig
-        rec, _ = open_recording(spawn=True)  # raises RerunViewerError with what to do instead
-        self.logger = RerunLogger(rec, inner.rig)
-
-    def __getattr__(self, name: str):
-        return getattr(self.__dict__["inner"], name)
-
-    def __setattr__(self, name: str, value) -> None:
-        if name == "on_encoded":
-            setattr(self.inner, name, value)
-        else:
-            super().__setattr__(name, value)
-
-    @property
-    def finished(self) -> bool:
-        return self.inner.finished
-
-    def streams(self):
-        return self.inner.streams()
-
-    def read(self, timeout_s=None):
-        sample = self.inner.read(timeout_s)
-        if sample is not None:
-            self.logger.log(sample)
-        return sample
-
-    def close(self) -> None:
-        self.inner.close()
-
-
 def run_live(
     seed: int = 0,
     width: int = 1280,
@@ -177,8 +140,8 @@ def run_live(
     step = progress.add_task("starting the simulated site (its own process) and the operator's display node")
     try:
         if transport:
-            from teleview.cli.demo_transport import TransportedSource
             from teleview.sim import SimConfig
+            from teleview.sources.transported import TransportedSource
 
             cameras = [c.name for c in SimConfig(seed=seed).cameras]
             spec = f"sim:seed={seed},width={width},height={height},realtime=true"
@@ -188,7 +151,9 @@ def run_live(
                 duration_s=duration_s or None, realtime=True, drift=_drift(seed, width, height)
             )
         if rerun_spawn:
-            source = _RerunTee(source)
+            from teleview.sources.rerun_log import RerunTee
+
+            source = RerunTee(source)
         progress.update(
             step,
             description="preparing the view pipeline" + (" (compiling its kernels)" if first else ""),

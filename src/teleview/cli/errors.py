@@ -59,7 +59,7 @@ USER_ERRORS: tuple[tuple[str, str], ...] = (
     ("teleview.immersive.session", "SessionError"),
     ("teleview.console.immersive_app", "PlanMismatch"),
     ("teleview.console.server", "ListenError"),
-    ("teleview.cli.demo_transport", "SiteError"),
+    ("teleview.sources.transported", "SiteError"),
 )
 
 #: Operating-system errors a user causes (a missing input, no permission, a full disk): one line, exit 2.

@@ -40,6 +40,7 @@ __all__ = [
     "open_recording",
     "viewer_available",
     "log_source",
+    "RerunTee",
     "TIMELINE",
 ]
 
@@ -275,3 +276,38 @@ def log_source(
             on_sample(sample, logger.stats)
     rec.flush()
     return logger.stats
+
+
+class RerunTee(Source):
+    """Passes a source through, logging every sample to a spawned Rerun viewer on the way. What else the inner
+    source offers (the transport's encoded passthrough) is the inner source's."""
+
+    def __init__(self, inner: Source):
+        self.inner, self.rig = inner, inner.rig
+        rec, _ = open_recording(spawn=True)  # raises RerunViewerError with what to do instead
+        self.logger = RerunLogger(rec, inner.rig)
+
+    def __getattr__(self, name: str):
+        return getattr(self.__dict__["inner"], name)
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "on_encoded":
+            setattr(self.inner, name, value)
+        else:
+            super().__setattr__(name, value)
+
+    @property
+    def finished(self) -> bool:
+        return self.inner.finished
+
+    def streams(self):
+        return self.inner.streams()
+
+    def read(self, timeout_s=None):
+        sample = self.inner.read(timeout_s)
+        if sample is not None:
+            self.logger.log(sample)
+        return sample
+
+    def close(self) -> None:
+        self.inner.close()

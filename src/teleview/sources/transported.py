@@ -1,4 +1,4 @@
-"""The demo's site-to-operator path through teleview's transport, all on this machine.
+"""A source seen through teleview's transport, all on this machine: the demo's site-to-operator path.
 
 The site runs in its own process, as it would on the machine: ``teleview node site`` with the simulator's cameras
 (H.264 over RTP/UDP on loopback, scans and the rig over Zenoh). This process is the operator's display node
