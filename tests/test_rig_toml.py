@@ -15,7 +15,9 @@ from teleview.geometry import (
     PINHOLE,
     CameraModel,
     as_transform,
+    rotation_from_rpy_deg,
     rotation_from_rvec,
+    rpy_deg_from_rotation,
     transform_points,
 )
 from teleview.rig import (
@@ -29,7 +31,6 @@ from teleview.rig import (
     rig_to_toml,
     save_rig,
 )
-from teleview.rig.toml_io import rotation_from_rpy_deg, rpy_deg_from_rotation
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

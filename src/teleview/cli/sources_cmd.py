@@ -234,7 +234,7 @@ def record_cmd(
 def _rig_tables(rig):
     from rich.table import Table
 
-    from teleview.rig.toml_io import rpy_deg_from_rotation
+    from teleview.geometry import rpy_deg_from_rotation
 
     tables = []
     cams = Table(title=f"rig {rig.name!r}: cameras", title_justify="left")

@@ -25,10 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-from teleview.geometry import CAMERA_FROM_LIDAR_AXES, CameraModel, as_transform, invert, is_rigid
+from teleview.geometry import (
+    CAMERA_FROM_LIDAR_AXES,
+    CameraModel,
+    as_transform,
+    invert,
+    is_rigid,
+    nearest_rotation,
+    rotation_error,
+)
 
 from .model import CameraSpec, LidarSpec, Rig, RigError
-from .toml_io import nearest_rotation, rotation_error
 
 __all__ = [
     "KittiObjectCalib",

@@ -17,10 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-from teleview.geometry import CAMERA_FROM_LIDAR_AXES, CameraModel, as_transform, invert, is_rigid
+from teleview.geometry import (
+    CAMERA_FROM_LIDAR_AXES,
+    CameraModel,
+    as_transform,
+    invert,
+    is_rigid,
+    rotation_error,
+)
 
 from .model import CameraSpec, Rig, RigError
-from .toml_io import rotation_error
 
 __all__ = ["read_opencv_rig", "OPENCV_SUFFIXES"]
 

@@ -17,7 +17,17 @@ from pathlib import Path
 
 import numpy as np
 
-from teleview.geometry import FISHEYE, PINHOLE, CameraModel, as_transform, is_rigid, rotation_from_rvec
+from teleview.geometry import (
+    FISHEYE,
+    PINHOLE,
+    CameraModel,
+    as_transform,
+    is_rigid,
+    rotation_error,
+    rotation_from_rpy_deg,
+    rotation_from_rvec,
+    rpy_deg_from_rotation,
+)
 
 from .model import (
     MAX_IMAGE_SIDE_PX,
@@ -78,42 +88,6 @@ _LIDAR_KEYS = {
 _BOX_KEYS = {"size_m", "rig_from_box"}
 _ROTATION_KEYS = ("rotation_matrix", "rotation_rvec_rad", "rotation_rpy_deg")
 _POSE_KEYS = {"translation_m", *_ROTATION_KEYS}
-
-
-# -- rotations -----------------------------------------------------------------------------------------------------
-def rotation_from_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
-    """R = Rz(yaw) @ Ry(pitch) @ Rx(roll), angles in degrees (the aerospace z-y'-x'' convention)."""
-    r, p, y = (math.radians(a) for a in (roll_deg, pitch_deg, yaw_deg))
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def rpy_deg_from_rotation(rotation: np.ndarray) -> tuple[float, float, float]:
-    """Inverse of :func:`rotation_from_rpy_deg` (pitch in [-90, 90] degrees)."""
-    r = np.asarray(rotation, dtype=np.float64)
-    pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
-    roll = math.atan2(r[2, 1], r[2, 2])
-    yaw = math.atan2(r[1, 0], r[0, 0])
-    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
-
-
-def nearest_rotation(matrix: np.ndarray) -> np.ndarray:
-    """The rotation nearest (Frobenius) to a 3x3 matrix, ``U @ V.T`` from its SVD (what ``cv2.Rodrigues`` does)."""
-    u, _, vt = np.linalg.svd(np.asarray(matrix, dtype=np.float64))
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        u[:, -1] *= -1
-        r = u @ vt
-    return r
-
-
-def rotation_error(rotation: np.ndarray) -> str:
-    """A short description of how far a 3x3 matrix is from a rotation (for error messages)."""
-    r = np.asarray(rotation, dtype=np.float64)
-    return f"max |R R^T - I| = {np.abs(r @ r.T - np.eye(3)).max():.3g}, det(R) = {np.linalg.det(r):.9g}"
 
 
 # -- writing -------------------------------------------------------------------------------------------------------
