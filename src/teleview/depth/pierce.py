@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from teleview.geometry import CameraModel
+from teleview.geometry import CameraModel, normalised_grid
 
 __all__ = ["PierceConfig", "PierceResult", "remove_pierce_through", "remove_behind_boxes", "window_for"]
 
@@ -144,28 +144,10 @@ def remove_behind_boxes(
     half = np.array([np.asarray(b.size_m, dtype=np.float64) / 2 for b in bl])
     out = np.empty_like(d)
     removed = np.empty(d.shape, np.bool_)
-    n, k = _behind_boxes(d, _rays(camera, *d.shape), box_from_cam, half, float(min_gap_m), out, removed)
-    return PierceResult(out, removed, int(k), int(n - k))
-
-
-_RAYS: dict[tuple, tuple[CameraModel, np.ndarray]] = {}
-
-
-def _rays(camera: CameraModel, h: int, w: int) -> np.ndarray:
-    """(h, w, 2) float64 undistorted normalised coordinates of every pixel (cached per camera object)."""
-    key = (id(camera), h, w)
-    hit = _RAYS.get(key)
-    if hit is not None and hit[0] is camera:
-        return hit[1]
-    v, u = np.mgrid[0:h, 0:w]
-    xy = camera.undistort_normalised(
-        camera.normalised_from_pixels(np.column_stack([u.ravel(), v.ravel()]).astype(float))
+    n, k = _behind_boxes(
+        d, normalised_grid(camera, *d.shape), box_from_cam, half, float(min_gap_m), out, removed
     )
-    grid = np.ascontiguousarray(xy.reshape(h, w, 2), dtype=np.float64)
-    if len(_RAYS) > 16:
-        _RAYS.clear()
-    _RAYS[key] = (camera, grid)
-    return grid
+    return PierceResult(out, removed, int(k), int(n - k))
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

@@ -1,6 +1,7 @@
 """Pure-numpy geometry: camera models, rigid transforms, projection and rays. No IO, no other teleview imports."""
 
 from .camera import FISHEYE, PINHOLE, CameraModel
+from .grids import normalised_grid
 from .transforms import (
     CAMERA_FROM_LIDAR_AXES,
     as_transform,
@@ -23,6 +24,7 @@ from .transforms import (
 
 __all__ = [
     "CameraModel",
+    "normalised_grid",
     "PINHOLE",
     "FISHEYE",
     "CAMERA_FROM_LIDAR_AXES",
