@@ -192,3 +192,26 @@ def test_cli_optimise(tmp_path):
     assert "best" in proc.stdout
     proc = _cli("optimise", "--width", "32", "--step", "20", "--min-overlap", "1.0", "--overlap-depth", "0.3")
     assert proc.returncode == 2 and "no arrangement reaches overlap" in proc.stderr
+
+
+def test_cli_from_timestamps_with_a_moving_machine_reports_the_compensated_residual(data_dir, tmp_path):
+    """KITTI's car at 9.3 m/s: without compensation a static point moves v |Δt| between camera and lidar (the
+    oracle: 9.3 m/s times the measured |Δt|); with the ego-motion known to 1.2 % what is left is 1.2 % of that. The
+    camera pair's Δd from the rig's own motion falls too (the same eq. 5.2 model at the residual speed)."""
+    out = tmp_path / "ts.json"
+    proc = _cli("from-timestamps", str(data_dir / "kitti/raw_2011_09_26_drive_0001_timestamps"), "--rig",
+                str(data_dir / "kitti/raw_2011_09_26_calib"), "--streams", "image_02,image_03,velodyne_points",
+                "--resolution-scale", "0.25", "--precision", "0.3", "--machine-speed", "9.3", "--json", str(out))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads(out.read_text())
+    assert rep["machine_speed_m_s"] == 9.3 and rep["motion_error"] == pytest.approx(0.012)
+    pairs = {tuple(r["sensors"]): r for r in rep["pairs"]}
+    lid = pairs[("cam2", "velodyne")]
+    e = lid["ego_motion"]["at_mean_abs"]
+    assert e["uncompensated_m"] == pytest.approx(9.3 * lid["sync"]["mean_abs_ms"] * 1e-3)
+    assert e["compensated_m"] == pytest.approx(0.012 * e["uncompensated_m"])
+    cams = pairs[("cam2", "cam3")]["ego_motion"]["at_p95_abs"]
+    assert 0 < cams["compensated_m"] < 0.05 * cams["uncompensated_m"]
+    assert "compensated" in proc.stdout and "machine moving at 9.3 m/s" in proc.stdout
+    bad = _cli("from-timestamps", str(data_dir / "kitti/raw_2011_09_26_drive_0001_timestamps"), "--motion-error", "2")
+    assert bad.returncode == 2 and "--motion-error must be 0 to 1" in bad.stderr

@@ -15,6 +15,7 @@ from pathlib import Path
 import typer
 
 from teleview.cli.errors import FORCE_HELP, fail, require_finite
+from teleview.motion.odometry import ODOMETRY_DRIFT
 
 sync_app = typer.Typer(
     name="sync",
@@ -236,6 +237,19 @@ def from_timestamps_cmd(
         "camera, not faster for the same one",
     ),
     seed: int = typer.Option(0, help="random seed"),
+    machine_speed: float = typer.Option(
+        0.0,
+        "--machine-speed",
+        help="the rig's own speed, m/s (a driving machine): every static point then moves at it relative to the "
+        "rig, so each pair also shows what that costs, and what is left once the view pipeline compensates "
+        "the ego-motion",
+    ),
+    motion_error: float = typer.Option(
+        ODOMETRY_DRIFT,
+        "--motion-error",
+        help="the share of the machine's speed the ego-motion misses (0.012: lidar odometry's drift); the "
+        "compensated effect is the effect at this share of --machine-speed",
+    ),
     json_out: Path | None = typer.Option(None, "--json", help="also write the report as JSON"),
     force: bool = typer.Option(False, "--force", help=FORCE_HELP),
 ) -> None:
@@ -251,9 +265,16 @@ def from_timestamps_cmd(
     from teleview.sync.fromlogs import analyse_logs
     from teleview.sync.timestamps import TimestampError
 
-    require_finite(speed=speed, precision=precision, resolution_scale=resolution_scale)
+    require_finite(
+        speed=speed, precision=precision, resolution_scale=resolution_scale, machine_speed=machine_speed,
+        motion_error=motion_error,
+    )  # fmt: skip
     if not 0 <= speed <= 1e3:
         fail(f"--speed must be 0 to 1000 m/s, got {speed}")
+    if not 0 <= machine_speed <= 1e3:
+        fail(f"--machine-speed must be 0 to 1000 m/s, got {machine_speed}")
+    if not 0 <= motion_error <= 1:
+        fail(f"--motion-error must be 0 to 1 (a share of the machine's speed), got {motion_error}")
     if not 0 < precision < 1:
         fail(f"--precision must be between 0 and 1 (a relative half-width), got {precision}")
     if not 0 < resolution_scale <= 4:
@@ -265,6 +286,7 @@ def from_timestamps_cmd(
             path, speed_m_s=speed, rig_path=rig,
             streams=[s.strip() for s in streams.split(",")] if streams else None,
             depth_range_m=_depth_range(depth_min, depth_max), rel_half_width=precision, scale=resolution_scale, seed=seed,
+            machine_speed_m_s=machine_speed, motion_error=motion_error,
         )  # fmt: skip
     except (TimestampError, RigError, FileNotFoundError) as exc:
         fail(str(exc))
@@ -287,6 +309,25 @@ def from_timestamps_cmd(
                       f"{s['mean_ms']:+.3f}", f"{s['std_ms']:.3f}",
                       f"{s['p95_abs_ms']:.3f}", f"{s['max_abs_ms']:.3f}", e1, e2)  # fmt: skip
     console.print(table)
+    if machine_speed > 0:
+        ego = Table(
+            title=f"the machine moving at {machine_speed:g} m/s: its effect on static points, without and with "
+            f"ego-motion compensation (velocity known to {100 * motion_error:g} %)"
+        )
+        for col in ("pair", "at mean |Δt|", "compensated", "at p95 |Δt|", "compensated "):
+            ego.add_column(col, justify="left" if col == "pair" else "right")
+        for row in report["pairs"]:
+            e = row.get("ego_motion")
+            if e is None:
+                continue
+            word = "Δd" if e["kind"] == "depth_uncertainty" else "moves"
+            cells = [
+                f"{word} {e[k][part]:.4f} m"
+                for k in ("at_mean_abs", "at_p95_abs")
+                for part in ("uncompensated_m", "compensated_m")
+            ]
+            ego.add_row(" - ".join(row["sensors"]), *cells)
+        console.print(ego)
     if json_out is not None:
         write_text(json_out, json.dumps(report, indent=2, default=float))
 
@@ -314,7 +355,9 @@ def optimise_cmd(
 
     from teleview.sync.design import optimise_convergence, pinhole_camera
 
-    require_finite(speed=speed, sync_ms=sync_ms, min_overlap=min_overlap, overlap_depth=overlap_depth, hfov=hfov)
+    require_finite(
+        speed=speed, sync_ms=sync_ms, min_overlap=min_overlap, overlap_depth=overlap_depth, hfov=hfov
+    )
     if not 0 <= speed <= 1e3:
         fail(f"--speed must be 0 to 1000 m/s, got {speed}")
     if not 0 <= sync_ms <= 1e5:

@@ -22,6 +22,9 @@ from .trajectory import Trajectory
 __all__ = ["OdometryConfig", "LidarOdometry", "OdometryError", "ODOMETRY_SOURCE"]
 
 ODOMETRY_SOURCE = "lidar odometry (kiss-icp)"
+#: the share of the distance travelled that the odometry's position drifts by (kiss-icp on KITTI's odometry
+#: sequences: about 1.2 %, benchmarks/bench_motion.py), so the share of the machine's velocity it misses
+ODOMETRY_DRIFT = 0.012
 
 
 class OdometryError(RuntimeError):

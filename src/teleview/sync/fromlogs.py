@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from teleview.geometry import CameraModel, as_transform
+from teleview.motion.odometry import ODOMETRY_DRIFT
 from teleview.rig import CameraSpec, Rig
 
 from .pair import sample_depth_uncertainty
@@ -66,6 +67,25 @@ def _kitti_rig(folder: Path, rig_path: Path | None) -> tuple[Rig, str]:
     return kitti_published_rig(), "KITTI published stereo geometry (0.54 m baseline, f = 721.5 px)"
 
 
+#: the share of the machine's speed an ego-motion estimate misses by default: lidar odometry's translation drift
+MOTION_ERROR = ODOMETRY_DRIFT
+#: pixel pairs drawn at most for the Δd left after compensation (a few seconds; its interval is wider)
+RESIDUAL_PROPOSALS = 10_000_000
+
+
+def _ego_effect(kind: str, sync: dict, speed_m_s: float, motion_error: float, effect) -> dict:
+    """The effect (``effect(speed, |Δt| ms)``: metres) of the rig's own motion at the mean and p95 |Δt|, without and
+    with ego-motion compensation."""
+    out = {"kind": kind, "machine_speed_m_s": speed_m_s}
+    for key, dt_ms in (("at_mean_abs", sync["mean_abs_ms"]), ("at_p95_abs", sync["p95_abs_ms"])):
+        out[key] = {
+            "sync_error_ms": dt_ms,
+            "uncompensated_m": float(effect(speed_m_s, dt_ms)),
+            "compensated_m": float(effect(speed_m_s * motion_error, dt_ms)) if motion_error > 0 else 0.0,
+        }
+    return out
+
+
 def analyse_logs(
     path: str | Path,
     *,
@@ -76,11 +96,19 @@ def analyse_logs(
     rel_half_width: float = 0.05,
     scale: float = 1.0,
     seed: int = 0,
+    machine_speed_m_s: float = 0.0,
+    motion_error: float = MOTION_ERROR,
 ) -> dict:
     """Report (a JSON-ready dict) for a KITTI raw drive folder or a teleview MCAP recording.
 
     ``scale`` evaluates Δd with each camera's image scaled by that factor (1: the rig's own pixels); Δd is a mean
-    over pixel pairs and changes with the resolution, so the report names the pixels used (``resolution_px``)."""
+    over pixel pairs and changes with the resolution, so the report names the pixels used (``resolution_px``).
+
+    ``machine_speed_m_s`` > 0: the rig itself moves, so every static point moves relative to it at that speed. Each
+    pair then also gets ``ego_motion``: its effect at that speed as measured (no compensation), and what is left
+    once the pipeline moves the points by the ego-motion (the machine's velocity known to ``motion_error``, a
+    fraction of it: the effect at ``motion_error`` times the speed). Objects moving on their own (``speed_m_s``)
+    are not compensated."""
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such timestamp folder or MCAP file")
@@ -127,18 +155,33 @@ def analyse_logs(
                 eff[key] = {"sync_error_ms": dt_ms, "mean_m": r.mean_m, "ci95_m": [r.ci_low_m, r.ci_high_m],
                             "samples": len(r.samples)}  # fmt: skip
             row["effect"] = eff
+            if machine_speed_m_s > 0:
+                row["ego_motion"] = _ego_effect(
+                    "depth_uncertainty", s, machine_speed_m_s, motion_error,
+                    # a residual motion is small, so few pixel pairs count: at most RESIDUAL_PROPOSALS drawn
+                    lambda v, dt_ms, ca=ca, cb=cb: sample_depth_uncertainty(
+                        ca, cb, v, dt_ms * 1e-3, depth_range_m=depth_range_m, rel_half_width=rel_half_width,
+                        seed=seed, max_proposals=RESIDUAL_PROPOSALS if v < machine_speed_m_s else 200_000_000,
+                    ).mean_m,
+                )  # fmt: skip
         else:
             row["effect"] = {
                 "kind": "displacement",
                 "at_mean_abs_m": speed_m_s * s["mean_abs_ms"] * 1e-3 if pe.frames else math.nan,
                 "at_p95_abs_m": speed_m_s * s["p95_abs_ms"] * 1e-3 if pe.frames else math.nan,
             }
+            if machine_speed_m_s > 0 and pe.frames:
+                row["ego_motion"] = _ego_effect(
+                    "displacement", s, machine_speed_m_s, motion_error, lambda v, dt_ms: v * dt_ms * 1e-3
+                )
         rows.append(row)
     return {
         "source": source,
         "path": str(p),
         "geometry": geometry,
         "speed_m_s": speed_m_s,
+        "machine_speed_m_s": machine_speed_m_s,
+        "motion_error": motion_error if machine_speed_m_s > 0 else None,
         "streams": {k: int(len(v)) for k, v in times.items()},
         "pairs": rows,
     }
