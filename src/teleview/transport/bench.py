@@ -50,9 +50,9 @@ class BenchConfig:
 
 
 class StallProbe:
-    """How late this machine wakes a sleeping thread, sampled every ``period_s`` while a run goes on: an oracle
-    for the load other sessions put on a shared machine (a late wake-up delays every node's threads alike, and no
-    setting of ours can remove it)."""
+    """How late the machine wakes a sleeping thread, sampled every ``period_s`` while a run goes on: an oracle
+    for the load other programs put on it (a late wake-up delays every node's threads alike, and no setting of
+    ours can remove it)."""
 
     def __init__(self, period_s: float = 0.01):
         import threading

@@ -414,7 +414,6 @@ def run_all(data_dir: Path | None = None, quick: bool = False, progress=None) ->
 
     out = {"machine": machine_info()}
     out["machine"]["malloc_tuned"] = tune_allocator()
-    out["machine"]["note"] = "a 2-core machine shared with other sessions; see loadavg"
     out["completion_middlebury"] = completion_middlebury()
     if data_dir is not None and (Path(data_dir) / "kitti" / "object").exists():
         out["completion_kitti"] = completion_kitti(data_dir)
