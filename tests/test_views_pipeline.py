@@ -376,3 +376,9 @@ def test_depth_camera_is_the_size_of_the_depth_images(drift, pipe):
         cam = pipe.depth_camera(name)
         assert depth.shape == (cam.height, cam.width)
         assert cam.width == round(drift.rig.camera(name).width * PipelineConfig().depth_scale)
+
+
+def test_flags_carry_their_kind(drift, pipe):
+    res = pipe.process({"cam_a": drift.camera_frame("cam_a", 0)}, drift.lidar_scan(0))
+    missing = [f for f in res.flags if f.kind == "missing_frame"]
+    assert missing == ["missing_frame: cam_b"] and isinstance(missing[0], str)

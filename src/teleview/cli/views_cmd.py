@@ -74,8 +74,7 @@ def render(
         for k, v in r.stage_ms.items():
             stage_ms.setdefault(k, []).append(v)
         for f in r.flags:
-            key = f.split(":")[0]
-            flags[key] = flags.get(key, 0) + 1
+            flags[f.kind] = flags.get(f.kind, 0) + 1
         stem = f"{done:05d}"
         if r.augmented is not None:
             cv2.imwrite(str(out / f"augmented_{stem}.png"), cv2.cvtColor(r.augmented, cv2.COLOR_RGB2BGR))

@@ -12,7 +12,15 @@ from .occluder import (
     points_in_occluders,
     remove_occluder,
 )
-from .pipeline import STAGES, PipelineConfig, ViewPipeline, ViewResult, default_novel_cameras, tune_allocator
+from .pipeline import (
+    STAGES,
+    Flag,
+    PipelineConfig,
+    ViewPipeline,
+    ViewResult,
+    default_novel_cameras,
+    tune_allocator,
+)
 
 __all__ = [
     "RenderConfig",
@@ -26,6 +34,7 @@ __all__ = [
     "points_in_occluders",
     "remove_occluder",
     "STAGES",
+    "Flag",
     "PipelineConfig",
     "ViewPipeline",
     "ViewResult",

@@ -65,6 +65,7 @@ from .novel import RenderConfig, render
 from .occluder import OccluderConfig, lidar_points_in_rig, occluder_mask, points_in_occluders, remove_occluder
 
 __all__ = [
+    "Flag",
     "PipelineConfig",
     "ViewPipeline",
     "ViewResult",
@@ -113,6 +114,17 @@ class PipelineConfig:
     backend: str = "auto"
 
 
+class Flag(str):
+    """One thing that went wrong or was missing in a frame: its text (``"stale_scan: 310 ms old"``) with its
+    ``kind``, the fixed word before the colon (``"stale_scan"``), for counting and tests."""
+
+    __slots__ = ()
+
+    @property
+    def kind(self) -> str:
+        return self.split(":", 1)[0]
+
+
 @dataclass(frozen=True, eq=False)
 class ViewResult:
     """One frame's output.
@@ -121,7 +133,7 @@ class ViewResult:
     off; ``None`` without a frame of A); ``novel`` name -> (h, w, 3) uint8; ``depths`` camera -> dense (h, w)
     float32 metres at ``depth_scale``; ``occluder_mask`` camera A's occluder pixels; ``stage_ms`` per stage and
     ``total``; ``counts`` (points, filled drop-outs, pierce-through removed, refilled pixels, ...); ``flags``
-    what went wrong or was missing (empty when all is well); ``scan_seq`` the scan used.
+    what went wrong or was missing (:class:`Flag`; empty when all is well); ``scan_seq`` the scan used.
     """
 
     augmented: np.ndarray | None
@@ -872,7 +884,7 @@ class ViewPipeline:
             occluder_mask=mask_a,
             stage_ms=stage_ms,
             counts=counts,
-            flags=flags,
+            flags=[Flag(f) for f in flags],
             scan_seq=None if cur is None else cur.seq,
             frame_ns=frame_ns,
         )
