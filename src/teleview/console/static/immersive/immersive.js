@@ -34,6 +34,7 @@ const state = {
   seq: 0, command: [0, 0], pendingInput: null, xrSupported: false, xr: false,
   study: null, presented: 0, presentTimes: [], videoLatency: [], controlLatency: [], controlLatencyNextFrame: [], lastDrawn: null, frameMs: [], renderMs: [], lastRaf: null,
   rejected: 0, errors: 0, unsupported: null, arrival: [], decoded: [], controlSplit: [], video: null, stereoIndex: 0, skipped: 0,
+  frameQueue: [], dropped: 0,
   dirty: true, rendered: 0, displayFrames: 0, trace: new Map(), // capture_us -> where each stereo frame was when (server-clock ms): see traceOf()
   rxBytes: 0, flow: null,
 };
@@ -419,14 +420,11 @@ function makeDecoder() {
       const tr = traceOf(frame.timestamp);
       tr.decoded = nowServerMs();
       push(state.decoded, tr.decoded - frame.timestamp / 1000);
-      v.ctx.drawImage(frame, 0, 0, v.canvas.width, v.canvas.height);
-      v.tex.needsUpdate = true;
-      state.dirty = true;
-      tr.drawn = nowServerMs();
-      const fs = state.frameStates.get(frame.timestamp);
-      frame.close();
-      if (fs) { state.shown = fs; applyFrameState(fs); }
-      state.toMeasure = { ts: frame.timestamp, fs };
+      // each decoded frame waits for its own display frame: two decoded between display frames are both shown
+      // (one display frame apart) instead of the first being drawn over; more than FRAME_QUEUE waiting (a page far
+      // behind) drops the oldest
+      state.frameQueue.push(frame);
+      while (state.frameQueue.length > FRAME_QUEUE) { state.frameQueue.shift().close(); state.dropped++; }
     },
     // a failed decoder is closed and a new one made at the next key frame (onChunk), never in a loop; a browser
     // that cannot decode the codec at all is caught by checkCodec() and told on screen
@@ -457,6 +455,24 @@ function onChunk(buf) {
   v.decoder.decode(new EncodedVideoChunk({ type: key ? "key" : "delta", timestamp: captureUs, data: c.data }));
 }
 
+// decoded frames waiting for a display frame, at most FRAME_QUEUE (each waits at most a display frame per one ahead)
+const FRAME_QUEUE = 3;
+
+// one decoded frame into the video texture, with the frame state (AR, vehicle) captured with it
+function showDecoded(frame) {
+  const v = state.video;
+  const tr = traceOf(frame.timestamp);
+  v.ctx.drawImage(frame, 0, 0, v.canvas.width, v.canvas.height);
+  v.tex.needsUpdate = true;
+  state.dirty = true;
+  tr.drawn = nowServerMs();
+  const fs = state.frameStates.get(frame.timestamp);
+  const ts = frame.timestamp;
+  frame.close();
+  if (fs) { state.shown = fs; applyFrameState(fs); }
+  state.toMeasure = { ts, fs };
+}
+
 // -- the frame loop -----------------------------------------------------------------------------------------------
 function frame() {
   const t0 = performance.now();
@@ -475,6 +491,7 @@ function frame() {
   pollGamepad();
   const [w, h] = [canvas.clientWidth, canvas.clientHeight];
   if (w !== state.cssSize?.[0] || h !== state.cssSize?.[1]) { state.cssSize = [w, h]; state.dirty = true; }
+  if (state.frameQueue.length) showDecoded(state.frameQueue.shift());
   const draw = state.xr || RENDER_ALWAYS || state.dirty;
   if (draw) {
     state.dirty = false;
@@ -742,7 +759,7 @@ function showStudy(step) {
 window.immersive = {
   state, setViewpoint, setAugmentation, setMode,
   summary: () => ({
-    presented: state.presented, rendered: state.rendered, display_frames: state.displayFrames, errors: state.errors, skipped: state.skipped, rejected: state.rejected, viewpoint: state.shown && state.shown.viewpoint,
+    presented: state.presented, rendered: state.rendered, display_frames: state.displayFrames, errors: state.errors, skipped: state.skipped, dropped: state.dropped, rejected: state.rejected, viewpoint: state.shown && state.shown.viewpoint,
     augmentation: state.augmentation, mode: state.mode, xr_supported: state.xrSupported, webgl: !!renderer, webgl_error: glError, unsupported: state.unsupported,
     anchors: state.shown && state.shown.anchors, xyz_m: state.shown && state.shown.xyz_m, live: !!(state.task && state.task.live),
     eye_vfov_deg: cams.left.fov, eye_aspect: cams.left.aspect, video_fps: videoFps(), video_latency_ms: median(state.videoLatency),
