@@ -88,7 +88,7 @@ def test_toggles_and_novel_pose(drift, pipe):
 
 def test_warm_up_compiles_every_kernel(pipe):
     # after construction each numba kernel of the stages has a compiled signature: no JIT inside the stream
-    from teleview.depth import completion, ground, pierce, projection, temporal_filter
+    from teleview.depth import completion, ground, occluders, pierce, projection, temporal_filter
     from teleview.views import novel, occluder
 
     kernels = [
@@ -102,7 +102,7 @@ def test_warm_up_compiles_every_kernel(pipe):
         pierce._pierce_through,
         pierce._behind_boxes,
         projection._project_pinhole,
-        occluder._rig_and_boxes,
+        occluders._rig_and_boxes,
         temporal_filter._filter_scan,
         occluder._pixels_of,
         occluder._refill_from_b,

@@ -54,6 +54,7 @@ from teleview.depth import (
 )
 from teleview.depth.gpu import available as gpu_available
 from teleview.depth.gpu import complete as gpu_complete
+from teleview.depth.occluders import OccluderConfig, lidar_points_in_rig, occluder_mask, points_in_occluders
 from teleview.geometry import CameraModel, invert, look_at, transform_points
 from teleview.motion import EgoMotion, points_at_time
 from teleview.rig import Rig
@@ -62,7 +63,7 @@ from teleview.sensors import Frame, Scan
 from ._grids import normalised_grid, resize_to
 from .gpu import render as gpu_render
 from .novel import RenderConfig, render
-from .occluder import OccluderConfig, lidar_points_in_rig, occluder_mask, points_in_occluders, remove_occluder
+from .occluder import remove_occluder
 
 __all__ = [
     "Flag",
