@@ -10,8 +10,10 @@ import pytest
 
 from teleview.calibration.edge_scene import KITTI_LIKE_CAMERA_FROM_LIDAR, edge_scene, render_edge_frame
 from teleview.calibration.lidar_camera import (
+    DEFAULT_EDGE_FRACTIONS,
+    DEFAULT_SCHEDULE,
+    _distance_stacks,
     equal_axis_perturbations,
-    image_edge_distances,
     lidar_depth_edges,
     pose_errors_by_axis,
     profile_edge_offset,
@@ -35,6 +37,19 @@ def thin_beam():
 @pytest.fixture(scope="module")
 def wide_beam():
     return [render_edge_frame(edge_scene(s), seed=100 + s, beam_halfwidth_rad=WIDE_BEAM_RAD) for s in SCENES]
+
+
+# Each street's edge-distance maps (one per strong-edge threshold), computed once for every refinement of it here:
+# the maps refine_lidar_by_edges computes itself (capped where its coarsest scale stops seeing), so that each
+# refinement below is the one it would run on its own.
+@pytest.fixture(scope="module")
+def thin_distances(thin_beam):
+    return _distance_stacks(thin_beam, DEFAULT_EDGE_FRACTIONS, DEFAULT_SCHEDULE)
+
+
+@pytest.fixture(scope="module")
+def wide_distances(wide_beam):
+    return _distance_stacks(wide_beam, DEFAULT_EDGE_FRACTIONS, DEFAULT_SCHEDULE)
 
 
 def _elevation(p):
@@ -69,9 +84,8 @@ def test_scan_rings_on_real_kitti_scans(data_dir):
         assert np.all(np.diff(med) < 0) and 1.5 < med[0] < 3.5 and -25 < med[-1] < -22.5
 
 
-def _ends(frames, offset):
+def _ends(frames, offset, distances):
     out = []
-    distances = [image_edge_distances(f.image) for f in frames]
     for p in equal_axis_perturbations(4, seed=7):
         est, _ = refine_lidar_by_edges(
             frames, p @ KITTI_LIKE_CAMERA_FROM_LIDAR, edge_offset=offset, distances=distances
@@ -82,39 +96,40 @@ def _ends(frames, offset):
 
 
 @pytest.mark.slow
-def test_thin_beam_edges_are_unbiased_halfway_across_the_gap(thin_beam):
+def test_thin_beam_edges_are_unbiased_halfway_across_the_gap(thin_beam, thin_distances):
     """With a thin beam the true edge lies anywhere between the near ray and the far one: halfway across (offset
     0.5) the refinement lands within 1.2 cm and 0.1 degree of the truth from 5 cm / 1 degree starts, while the near
     points themselves (offset 0) narrow every silhouette by half a step and pull the lidar forward by over 1.5 cm
     (measured, calib.json lidar_synthetic: 0.48 cm against z -2.3 cm)."""
-    half = _ends(thin_beam, 0.5)
+    half = _ends(thin_beam, 0.5, thin_distances)
     assert np.all(np.linalg.norm(half[:, :3], axis=1) < 1.2)
     assert np.all(np.linalg.norm(half[:, 3:], axis=1) < 0.1)
-    near = _ends(thin_beam, 0.0)
+    near = _ends(thin_beam, 0.0, thin_distances)
     assert np.all(near[:, 2] < -1.5)
 
 
 @pytest.mark.slow
-def test_wide_beam_edges_are_unbiased_at_the_near_point(wide_beam):
+def test_wide_beam_edges_are_unbiased_at_the_near_point(wide_beam, wide_distances):
     """A beam half a step wide widens each near silhouette by half a step, which cancels the half step the near
     point sits inside it: offset 0.5 - b / step = 0.02, and the near points land within 1 cm and 0.1 degree
     (measured 0.29 cm); the thin-beam offset 0.5 now pushes the lidar back by over 1.5 cm (measured z +2.8 cm)."""
-    near = _ends(wide_beam, 0.0)
+    near = _ends(wide_beam, 0.0, wide_distances)
     assert np.all(np.linalg.norm(near[:, :3], axis=1) < 1.0)
     assert np.all(np.linalg.norm(near[:, 3:], axis=1) < 0.1)
-    half = _ends(wide_beam, 0.5)
+    half = _ends(wide_beam, 0.5, wide_distances)
     assert np.all(half[:, 2] > 1.5)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("beam", "expected"), [("thin", 0.5), ("wide", 0.5 - WIDE_BEAM_RAD / STEP_RAD)])
-def test_profile_finds_the_beams_edge_offset(beam, expected, thin_beam, wide_beam):
+def test_profile_finds_the_beams_edge_offset(beam, expected, request):
     """Profiling the alignment cost over the edge offset finds the model's offset for each beam within one grid
     step (0.125): 0.5 for the thin beam, 0.02 for the wide one."""
-    frames = thin_beam if beam == "thin" else wide_beam
+    frames = request.getfixturevalue(f"{beam}_beam")
+    distances = request.getfixturevalue(f"{beam}_distances")
     start = equal_axis_perturbations(1, seed=7)[0] @ KITTI_LIKE_CAMERA_FROM_LIDAR
     seen = []
-    best, est, _, rows = profile_edge_offset(frames, start, progress=seen.append)
+    best, est, _, rows = profile_edge_offset(frames, start, progress=seen.append, distances=distances)
     assert abs(best - expected) <= 0.125
     assert seen == rows and len(rows) == 11
     assert min(r["cost"] for r in rows) == next(r["cost"] for r in rows if r["offset"] == best)
@@ -134,13 +149,13 @@ def test_edge_offset_moves_edge_points_across_the_gap(thin_beam):
     assert np.allclose(np.abs(daz), STEP_RAD, atol=1e-9)
 
 
-def test_restarts_on_the_street_all_end_in_one_minimum(thin_beam):
+def test_restarts_on_the_street_all_end_in_one_minimum(thin_beam, thin_distances):
     """Four scenes pin the extrinsics down: from the start and 4 restarts 5 cm / 1 degree around it every end lies
     within 1.2 cm and 0.1 degree of the simulator's truth (the oracle), the ends spread less than 0.3 cm and
     0.03 degree on every axis (measured 0.21 cm, 0.016 degree; on the two KITTI frames 0.08 cm, see
     test_calib_lidar), and the kept end is the cheapest, each end exactly what a refinement from its start gives."""
     start = equal_axis_perturbations(1, seed=7)[0] @ KITTI_LIKE_CAMERA_FROM_LIDAR
-    distances = [image_edge_distances(f.image) for f in thin_beam]
+    distances = thin_distances
     seen = []
     est, info = refine_lidar_with_restarts(
         thin_beam, start, restarts=4, edge_offset=0.5, distances=distances, progress=seen.append

@@ -115,8 +115,20 @@ def _kitti_frames(data_dir):
     return frames, ref
 
 
+@pytest.fixture(scope="module")
+def kitti_distances(data_dir):
+    """Both KITTI frames (``_kitti_frames``) with their edge-distance maps at the default strong-edge thresholds,
+    computed once for the tests that refine on them: (frames, published camera_from_lidar, maps). The maps are the
+    ones refine_lidar_by_edges computes itself (capped where its coarsest scale stops seeing), so that each
+    refinement is the one it would run on its own."""
+    from teleview.calibration.lidar_camera import DEFAULT_EDGE_FRACTIONS, DEFAULT_SCHEDULE, _distance_stacks
+
+    frames, ref = _kitti_frames(data_dir)
+    return frames, ref, _distance_stacks(frames, DEFAULT_EDGE_FRACTIONS, DEFAULT_SCHEDULE)
+
+
 @pytest.mark.data
-def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
+def test_kitti_refinement_from_every_seeded_perturbation(kitti_distances):
     """The issue's goal: from each of 8 fixed 5 cm / 1 degree perturbations (``equal_axis_perturbations``) of the
     published KITTI extrinsics (the oracle), the joint two-frame refinement comes back within 2 cm and 0.3 degrees,
     and closer than the perturbation on every translation and rotation axis.
@@ -127,18 +139,16 @@ def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
     the ends fell into two optima, 1.82-2.44 cm, 6 of 8 under 2 cm."""
     from teleview.calibration.lidar_camera import (
         equal_axis_perturbations,
-        image_edge_distances,
         pose_errors_by_axis,
         refine_lidar_by_edges,
     )
 
-    frames, ref = _kitti_frames(data_dir)
+    frames, ref, distances = kitti_distances
     perturbations = equal_axis_perturbations(8, seed=7)
     # the set is what its docstring says: 5 cm and 1 degree, 2.89 cm and 0.577 degrees on every axis
     for p in perturbations:
         dt, dr = pose_errors_by_axis(p, np.eye(4))
         assert np.allclose(np.abs(dt), 0.05 / np.sqrt(3)) and np.allclose(np.abs(dr), 1 / np.sqrt(3))
-    distances = [image_edge_distances(f.image) for f in frames]
     for p in perturbations:
         start = p @ ref
         est, info = refine_lidar_by_edges(frames, start, distances=distances)
@@ -153,28 +163,28 @@ def test_kitti_refinement_from_every_seeded_perturbation(data_dir):
 
 
 @pytest.mark.data
-def test_averaging_the_thresholds_merges_the_two_kitti_optima(data_dir):
+def test_averaging_the_thresholds_merges_the_two_kitti_optima(kitti_distances):
     """From KITTI's published extrinsics (the oracle) and 8 restarts 5 cm / 1 degree around it. On the single 6 %
     threshold (the baseline) the ends fall into the two optima of the lateral/yaw valley: equally cheap, their
     lateral spread over 0.8 cm (measured 1.29 cm) and yaw spread over 0.04 degree (0.067). On the default range of
     thresholds they are one: lateral spread under 0.3 cm (measured 0.08 cm), and every end within 2 cm and
     0.3 degree. The kept end is the cheapest; each end is what a refinement from its own start gives."""
     from teleview.calibration.lidar_camera import (
+        DEFAULT_SCHEDULE,
+        _distance_stacks,
         equal_axis_perturbations,
-        image_edge_distances,
         pose_errors_by_axis,
         refine_lidar_by_edges,
         refine_lidar_with_restarts,
     )
 
-    frames, ref = _kitti_frames(data_dir)
-    single = [image_edge_distances(f.image, 0.06) for f in frames]
+    frames, ref, distances = kitti_distances
+    single = _distance_stacks(frames, 0.06, DEFAULT_SCHEDULE)
     _, base = refine_lidar_with_restarts(frames, ref, restarts=8, distances=single)
     assert all(e["equal"] for e in base["ends"])  # both optima cost the same within 0.1 % (measured 0.007 %)
     assert base["spread_translation_m"][0] > 0.008
     assert base["spread_rotation_deg"][1] > 0.04
 
-    distances = [image_edge_distances(f.image) for f in frames]
     est, info = refine_lidar_with_restarts(frames, ref, restarts=8, distances=distances)
     assert all(e["equal"] for e in info["ends"])
     assert info["spread_translation_m"][0] < 0.003

@@ -67,12 +67,19 @@ def _cast(scene: EdgeScene, origin: np.ndarray, dirs: np.ndarray, chunk: int = 3
         inv = 1.0 / dirs
         lo, hi = scene.boxes[:, 0] - origin, scene.boxes[:, 1] - origin
         for s in range(0, n, chunk):
-            iv = inv[s : s + chunk, None, :]
-            t1, t2 = lo[None] * iv, hi[None] * iv
-            tmin = np.minimum(t1, t2)
-            near_axis = np.argmax(tmin, axis=2)
-            t_near = np.max(tmin, axis=2)
-            t_far = np.min(np.maximum(t1, t2), axis=2)
+            # slab test per axis on (rays, boxes) arrays: the reductions over the three axes as elementwise
+            # maxima and minima (the same values; on ties the first axis, as argmax takes it)
+            tmin, tmax = [], []
+            for k in range(3):
+                iv = inv[s : s + chunk, k, None]
+                t1, t2 = lo[None, :, k] * iv, hi[None, :, k] * iv
+                tmin.append(np.minimum(t1, t2))
+                tmax.append(np.maximum(t1, t2))
+            t_near = np.maximum(np.maximum(tmin[0], tmin[1]), tmin[2])
+            near_axis = np.where(
+                (tmin[0] >= tmin[1]) & (tmin[0] >= tmin[2]), 0, np.where(tmin[1] >= tmin[2], 1, 2)
+            )
+            t_far = np.minimum(np.minimum(tmax[0], tmax[1]), tmax[2])
             hit = (t_near <= t_far) & (t_near > 0)
             t_box = np.where(hit, t_near, np.inf)
             b = np.argmin(t_box, axis=1)

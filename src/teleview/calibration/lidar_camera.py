@@ -301,7 +301,9 @@ def image_edge_distance(
     points = np.concatenate([points + t * tangent for t in (-0.5, -0.25, 0.0, 0.25, 0.5)])
     uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     bound = np.inf if max_px is None else float(max_px)
-    d, _ = cKDTree(points).query(
+    # an unbalanced tree without shrunk node boxes: built as fast, and queried over the pixel grid about twice as
+    # fast as the default tree (the nearest distance does not depend on the tree)
+    d, _ = cKDTree(points, balanced_tree=False, compact_nodes=False).query(
         np.column_stack([uu.ravel(), vv.ravel()]), workers=-1, distance_upper_bound=bound
     )
     return np.minimum(d, bound).reshape(h, w).astype(np.float32)
@@ -327,22 +329,32 @@ def image_edge_distances(
 
 def _distance_at_scale(distance_px: np.ndarray, scale_px: float) -> np.ndarray:
     """The edge distance seen at one scale of the coarse-to-fine schedule: capped at 3 scales (edges farther away
-    say nothing) and blurred by half a scale (a smooth, wide basin at coarse scales)."""
+    say nothing) and blurred by half a scale (a smooth, wide basin at coarse scales). Each map of a (K, H, W)
+    stack on its own, into one (K, H, W) float32 array; an (H, W) map gives (H, W)."""
     import cv2
 
     f = np.minimum(distance_px, 3.0 * scale_px).astype(np.float32)
-    return cv2.GaussianBlur(f, (0, 0), scale_px / 2) if scale_px > 1 else f
+    if scale_px <= 1:
+        return f
+    out = np.empty_like(f)
+    for src, dst in zip(f.reshape(-1, *f.shape[-2:]), out.reshape(-1, *f.shape[-2:]), strict=True):
+        cv2.GaussianBlur(src, (0, 0), scale_px / 2, dst=dst)
+    return out
 
 
 def _sample_with_gradient(field: np.ndarray, u: np.ndarray, v: np.ndarray):
-    """Bilinear value and its (d/du, d/dv) at pixel coordinates (u, v) inside the field."""
-    h, w = field.shape
+    """Bilinear value and its (d/du, d/dv) at pixel coordinates (u, v) (N,) inside the field: (N,) arrays for an
+    (H, W) field, (K, N) for a (K, H, W) stack of fields (each map sampled at the same pixels)."""
+    h, w = field.shape[-2:]
     u = np.clip(u, 0, w - 1.001)
     v = np.clip(v, 0, h - 1.001)
     u0, v0 = u.astype(np.int64), v.astype(np.int64)
     fu, fv = u - u0, v - v0
-    a, b = field[v0, u0], field[v0, u0 + 1]
-    c, d = field[v0 + 1, u0], field[v0 + 1, u0 + 1]
+    # gathered from the flattened maps: (K, N) arrays in row order, each map's values contiguous
+    flat = field.reshape(*field.shape[:-2], h * w)
+    at = v0 * w + u0
+    a, b = np.take(flat, at, axis=-1), np.take(flat, at + 1, axis=-1)
+    c, d = np.take(flat, at + w, axis=-1), np.take(flat, at + w + 1, axis=-1)
     val = a * (1 - fu) * (1 - fv) + b * fu * (1 - fv) + c * (1 - fu) * fv + d * fu * fv
     return val, (b - a) * (1 - fv) + (d - c) * fv, (c - a) * (1 - fu) + (d - b) * fu
 
@@ -360,39 +372,58 @@ class _EdgeObjective:
         # each frame's maps as a (K, H, W) stack; a single (H, W) map is K = 1
         self.distances = [np.asarray(d).reshape((-1, *np.shape(d)[-2:])) for d in distances]
 
-    def set_scale(self, scale_px: float) -> None:
+    def set_scale(self, scale_px: float, cache: dict | None = None) -> None:
+        """Use the maps at ``scale_px`` (:func:`_distance_at_scale`); ``cache`` (scale -> each frame's (K, H, W)
+        maps) keeps them for the next objective on the same distance maps."""
         self.scale = scale_px
-        self.fields = [[_distance_at_scale(d, scale_px) for d in stack] for stack in self.distances]
+        fields = None if cache is None else cache.get(scale_px)
+        if fields is None:
+            fields = [_distance_at_scale(stack, scale_px) for stack in self.distances]
+            if cache is not None:
+                cache[scale_px] = fields
+        self.fields = fields
 
     def terms(self, x: np.ndarray):
-        """(cost, J^T W J (6, 6), J^T W r (6,)) with the IRLS weights of the Cauchy loss."""
+        """(cost, J^T W J (6, 6), J^T W r (6,)) with the IRLS weights of the Cauchy loss.
+
+        All K maps of a frame are sampled at once, as (K, N) arrays; each map's sums and products are then formed
+        from arrays of its own, as a loop over the maps forms them (the same numbers, to the last bit)."""
         t = _perturb(self.start, x)
         s2 = self.scale**2
         cost, jtj, jtr = 0.0, np.zeros((6, 6)), np.zeros(6)
         cap_cost = np.log1p(9.0)
+        steps = np.eye(3) * 1e-3
         for fr, fields, (pts, w) in zip(self.frames, self.fields, self.edges, strict=True):
             pc = transform_points(t, pts)
             px, _ = fr.camera.project_camera_points(pc)
             ok = (pc[:, 2] > 1.0) & fr.camera.in_image(px, 1.0)
             cost += cap_cost * float(np.sum(w[~ok]))
             pc, px, wk = pc[ok], px[ok], w[ok] / len(fields)
-            # d pixel / d camera point by central differences (any lens model); the chain rule below takes
-            # d pc = d rot x pc + d t
-            dp = []
+            n = len(pc)
+            # d pixel / d camera point by central differences (any lens model), all six shifted copies projected
+            # in one call; the chain rule below takes d pc = d rot x pc + d t
+            shifted, _ = fr.camera.project_camera_points(
+                np.concatenate([pc + sign * steps[k] for k in range(3) for sign in (1.0, -1.0)])
+            )
+            d, du, dv = _sample_with_gradient(fields, px[:, 0], px[:, 1])  # (K, N) each
+            dd = d * d / s2
+            # the Jacobian (K, N, 6): d distance / d rotation = pc x g, d distance / d translation = g
+            jac = np.empty((*d.shape, 6))
             for k in range(3):
-                e = np.zeros(3)
-                e[k] = 1e-3
-                pp, _ = fr.camera.project_camera_points(pc + e)
-                pm, _ = fr.camera.project_camera_points(pc - e)
-                dp.append((pp - pm) / 2e-3)
-            for field in fields:
-                d, du, dv = _sample_with_gradient(field, px[:, 0], px[:, 1])
-                cost += float(np.sum(wk * np.log1p(d * d / s2)))
-                g = np.column_stack([du * q[:, 0] + dv * q[:, 1] for q in dp])
-                jac = np.concatenate([np.cross(pc, g), g], axis=1)
-                irls = wk / (1.0 + d * d / s2)
-                jtj += (jac * irls[:, None]).T @ jac
-                jtr += (jac * irls[:, None]).T @ d
+                q = (shifted[2 * k * n : (2 * k + 1) * n] - shifted[(2 * k + 1) * n : (2 * k + 2) * n]) / 2e-3
+                jac[..., 3 + k] = du * q[:, 0] + dv * q[:, 1]
+            g0, g1, g2 = jac[..., 3], jac[..., 4], jac[..., 5]
+            jac[..., 0] = pc[:, 1] * g2 - pc[:, 2] * g1  # the cross product as np.cross forms it
+            jac[..., 1] = pc[:, 2] * g0 - pc[:, 0] * g2
+            jac[..., 2] = pc[:, 0] * g1 - pc[:, 1] * g0
+            irls = wk / (1.0 + dd)
+            for k in range(len(fields)):
+                cost += float(np.sum(wk * np.log1p(dd[k])))
+                # BLAS may sum a view into a larger array in another order than an array of its own
+                jk, dk = jac[k].copy(), d[k].copy()
+                weighted = jk * irls[k][:, None]
+                jtj += weighted.T @ jk
+                jtr += weighted.T @ dk
         return cost, jtj, jtr
 
 
@@ -480,18 +511,23 @@ def refine_lidar_by_edges(
         distances = _distance_stacks(frames, edge_fraction, schedule)
     elif len(distances) != len(frames):
         raise ValueError(f"{len(distances)} edge-distance maps for {len(frames)} frames")
-    objective = _EdgeObjective(frames, edges, distances, t0)
+    # the maps derived from the distances (closeness, each scale's) are made once per refinement, or once for
+    # all the refinements that share the distances (_share_distances)
+    shared = distances if isinstance(distances, _SharedDistances) else _SharedDistances(distances)
+    objective = _EdgeObjective(frames, edges, shared, t0)
     bounds = np.array([np.radians(max_rotation_deg)] * 3 + [max_translation_m] * 3)
-    closeness = [np.exp(-d / 1.5).mean(0).astype(np.float32) for d in objective.distances]
+    if shared.closeness is None:
+        shared.closeness = [np.exp(-d / 1.5).mean(0).astype(np.float32) for d in objective.distances]
+    closeness = shared.closeness
     info: dict = {"start_score": edge_alignment_score(t0, frames, closeness, edges), "stages": []}
     # a stage is kept only if it does not raise the cost on the last stage's (finest) map: a coarse map's
     # minimum can sit off the fine one's (clutter blurred in), and must not pull a good start away
-    finest = _EdgeObjective(frames, edges, distances, t0)
-    finest.set_scale(schedule[-1][0])
+    finest = _EdgeObjective(frames, edges, shared, t0)
+    finest.set_scale(schedule[-1][0], shared.at_scale)
     x = np.zeros(6)
     finest_cost = finest.terms(x)[0]
     for scale, axes in schedule:
-        objective.set_scale(scale)
+        objective.set_scale(scale, shared.at_scale)
         cand, cost = _levenberg_marquardt(objective, x, axes, bounds)
         cand_finest = finest.terms(cand)[0]
         kept = cand_finest <= finest_cost
@@ -505,14 +541,28 @@ def refine_lidar_by_edges(
     return est, info
 
 
+class _SharedDistances(list):
+    """The frames' edge-distance maps, with the maps a refinement derives from them, kept for the next refinement
+    of the same frames: ``closeness`` (the score's maps) and ``at_scale`` (scale -> :func:`_distance_at_scale` of
+    each frame's stack)."""
+
+    def __init__(self, maps):
+        super().__init__(maps)
+        self.closeness: list | None = None
+        self.at_scale: dict = {}
+
+
 def _share_distances(frames, refine_kw: dict) -> None:
-    """Compute the frames' edge-distance maps once into ``refine_kw`` for repeated refinements of them."""
+    """Compute the frames' edge-distance maps once into ``refine_kw`` for repeated refinements of them (given ones
+    are kept), so that the maps derived from them are computed once too."""
     if refine_kw.get("distances") is None:
         refine_kw["distances"] = _distance_stacks(
             frames,
             refine_kw.get("edge_fraction", DEFAULT_EDGE_FRACTIONS),
             refine_kw.get("schedule", DEFAULT_SCHEDULE),
         )
+    if not isinstance(refine_kw["distances"], _SharedDistances):
+        refine_kw["distances"] = _SharedDistances(refine_kw["distances"])
 
 
 def profile_edge_offset(

@@ -100,15 +100,17 @@ def render(
         oo = plane_from_world[:3, :3] @ o + plane_from_world[:3, 3]
         with np.errstate(divide="ignore", invalid="ignore"):
             t = -oo[2] / d[:, 2]
-        p = oo[None, :2] + t[:, None] * d[:, :2]
+        # the ray's point on the plane, in the plane's frame: one contiguous array per coordinate
+        px = oo[0] + t * d[:, 0]
+        py = oo[1] + t * d[:, 1]
         w, h = pl.size_m
-        hit = (t > 0) & (t < best_t) & (np.abs(p[:, 0]) <= w / 2) & (np.abs(p[:, 1]) <= h / 2)
+        hit = (t > 0) & (t < best_t) & (np.abs(px) <= w / 2) & (np.abs(py) <= h / 2)
         if not np.any(hit):
             continue
         th, tw = pl.texture.shape
         # texture coordinates in the pixel-centre convention
-        u = ((p[hit, 0] / w) + 0.5) * tw - 0.5
-        v = ((p[hit, 1] / h) + 0.5) * th - 0.5
+        u = ((px[hit] / w) + 0.5) * tw - 0.5
+        v = ((py[hit] / h) + 0.5) * th - 0.5
         n = int(hit.sum())
         cols = 4096  # remap takes maps under 32767 on a side: fold the hits into rows
         rows = -(-n // cols)
