@@ -8,6 +8,8 @@ from pathlib import Path
 # Figures are written to files, never shown: without this, pyplot may pick a GTK backend (GStreamer's gi is
 # loaded in the same process) and abort on a machine without a display.
 os.environ.setdefault("MPLBACKEND", "Agg")
+# as the CLI runs (teleview.cli.main): BLAS in one thread, the stages' own threads beside it
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 import pytest

@@ -15,6 +15,10 @@ from teleview.cli.errors import CliGroup, fail
 
 # teleview writes figures to files; never let pyplot pick a GUI backend (and abort without a display)
 os.environ.setdefault("MPLBACKEND", "Agg")
+# one CPU budget for the process: teleview's stages run their own threads (the view pipeline's, the kernels'
+# bands), and the matrices BLAS sees are small, so its own pool of a thread per core would only compete with them
+# (and stall while another program is busy). Set before numpy is imported; an explicit setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 #: The optional parts of teleview (pyproject.toml's extras), by the top-level module a command imports from one:
 #: a command that needs a missing one ends with one line naming the extra to install.
