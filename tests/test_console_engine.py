@@ -73,7 +73,6 @@ def test_each_scan_reaches_the_producer_once(tmp_path):
 def test_views_are_encoded_no_wider_than_the_pages_show_them():
     """A page that shows a view at 100 px of its 320 gets it at 100 px (made by ``shrink``, tested against OpenCV's
     area resampling below), the pages are told the new size, and without a width it is full size."""
-    import cv2
 
     from teleview.sim import SimSource
 
