@@ -175,37 +175,40 @@ class FoxgloveLive:
         return f"ws://{host}:{self.port}"
 
     # -- channels ---------------------------------------------------------------------------------------------
-    def _video_for(self, stream: str):
-        ch = self._video.get(stream)
+    def _channel(self, table: dict, key: str, make):
+        """``table[key]``, made once by ``make()`` (publishers on several threads ask for it)."""
+        ch = table.get(key)
         if ch is None:
             with self._lock:
-                ch = self._video.get(stream)
+                ch = table.get(key)
                 if ch is None:
-                    ch = self._video[stream] = self._video_channel(
-                        video_topic(stream), context=self._context, metadata={"teleview.stream": stream}
-                    )
+                    ch = table[key] = make()
         return ch
+
+    def _video_for(self, stream: str):
+        return self._channel(
+            self._video,
+            stream,
+            lambda: self._video_channel(
+                video_topic(stream), context=self._context, metadata={"teleview.stream": stream}
+            ),
+        )
 
     def _points_for(self, lidar: str):
-        ch = self._points.get(lidar)
-        if ch is None:
-            with self._lock:
-                ch = self._points.get(lidar)
-                if ch is None:
-                    from foxglove import Channel, Schema
+        def make():
+            from foxglove import Channel, Schema
 
-                    # the scans' one encoding (recordings and the transport's metadata use it too)
-                    schema = Schema(
-                        name="foxglove.PointCloud", encoding="protobuf", data=point_cloud_schema()
-                    )
-                    ch = self._points[lidar] = Channel(
-                        points_topic(lidar),
-                        schema=schema,
-                        message_encoding="protobuf",
-                        context=self._context,
-                        metadata={"teleview.lidar": lidar},
-                    )
-        return ch
+            # the scans' one encoding (recordings and the transport's metadata use it too)
+            schema = Schema(name="foxglove.PointCloud", encoding="protobuf", data=point_cloud_schema())
+            return Channel(
+                points_topic(lidar),
+                schema=schema,
+                message_encoding="protobuf",
+                context=self._context,
+                metadata={"teleview.lidar": lidar},
+            )
+
+        return self._channel(self._points, lidar, make)
 
     def topics(self) -> list[str]:
         """Every topic advertised so far."""
