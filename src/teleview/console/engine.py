@@ -398,7 +398,7 @@ class ConsoleEngine:
             self._display_w[stream] = None if width is None else max(MIN_DISPLAY_WIDTH, int(width))
 
     def _displayed(self, name: str, image: np.ndarray) -> np.ndarray:
-        """``image`` scaled down to the width the pages show stream ``name`` at (area average), if narrower."""
+        """``image`` scaled down to the width the pages show stream ``name`` at (:func:`shrink`), if narrower."""
         cap = self._display_w.get(name)
         h, w = image.shape[:2]
         if cap is None or w <= cap or image.ndim != 3:

@@ -62,7 +62,7 @@ def points_at_time(
         "ij,njk,kl->nil", invert(rig_from_lidar), trajectory.relative(int(target_ns), uniq), rig_from_lidar
     )
     out = np.empty_like(pts)
-    _move(np.ascontiguousarray(pts), inv.astype(np.int64), np.ascontiguousarray(moves), out)
+    _move(np.ascontiguousarray(pts), np.asarray(inv, dtype=np.int64), np.ascontiguousarray(moves), out)
     if fixed is not None:
         f = np.asarray(fixed, dtype=bool).reshape(-1)
         out[f] = pts[f]

@@ -29,6 +29,7 @@ its CRC or does not decode, and a message that does not parse, is reported with 
 
 from __future__ import annotations
 
+import functools
 import heapq
 import io
 import mmap
@@ -125,6 +126,7 @@ def points_topic(lidar: str) -> str:
 
 
 # -- protobuf schemas ------------------------------------------------------------------------------------------
+@functools.cache
 def _pb():
     from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage

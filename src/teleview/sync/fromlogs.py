@@ -67,21 +67,20 @@ def _kitti_rig(folder: Path, rig_path: Path | None) -> tuple[Rig, str]:
     return kitti_published_rig(), "KITTI published stereo geometry (0.54 m baseline, f = 721.5 px)"
 
 
-#: the share of the machine's speed an ego-motion estimate misses by default: lidar odometry's translation drift
-MOTION_ERROR = ODOMETRY_DRIFT
 #: pixel pairs drawn at most for the Δd left after compensation (a few seconds; its interval is wider)
 RESIDUAL_PROPOSALS = 10_000_000
 
 
-def _ego_effect(kind: str, sync: dict, speed_m_s: float, motion_error: float, effect) -> dict:
+def _ego_effect(kind: str, sync: dict, speed_m_s: float, motion_error: float, effect, residual=None) -> dict:
     """The effect (``effect(speed, |Δt| ms)``: metres) of the rig's own motion at the mean and p95 |Δt|, without and
-    with ego-motion compensation."""
+    with ego-motion compensation (``residual``, default ``effect``, at ``motion_error`` times the speed)."""
+    residual = effect if residual is None else residual
     out = {"kind": kind, "machine_speed_m_s": speed_m_s}
     for key, dt_ms in (("at_mean_abs", sync["mean_abs_ms"]), ("at_p95_abs", sync["p95_abs_ms"])):
         out[key] = {
             "sync_error_ms": dt_ms,
             "uncompensated_m": float(effect(speed_m_s, dt_ms)),
-            "compensated_m": float(effect(speed_m_s * motion_error, dt_ms)) if motion_error > 0 else 0.0,
+            "compensated_m": float(residual(speed_m_s * motion_error, dt_ms)) if motion_error > 0 else 0.0,
         }
     return out
 
@@ -97,7 +96,7 @@ def analyse_logs(
     scale: float = 1.0,
     seed: int = 0,
     machine_speed_m_s: float = 0.0,
-    motion_error: float = MOTION_ERROR,
+    motion_error: float = ODOMETRY_DRIFT,
 ) -> dict:
     """Report (a JSON-ready dict) for a KITTI raw drive folder or a teleview MCAP recording.
 
@@ -156,13 +155,17 @@ def analyse_logs(
                             "samples": len(r.samples)}  # fmt: skip
             row["effect"] = eff
             if machine_speed_m_s > 0:
-                row["ego_motion"] = _ego_effect(
-                    "depth_uncertainty", s, machine_speed_m_s, motion_error,
-                    # a residual motion is small, so few pixel pairs count: at most RESIDUAL_PROPOSALS drawn
-                    lambda v, dt_ms, ca=ca, cb=cb: sample_depth_uncertainty(
+
+                def dd(v, dt_ms, ca=ca, cb=cb, **kw):
+                    return sample_depth_uncertainty(
                         ca, cb, v, dt_ms * 1e-3, depth_range_m=depth_range_m, rel_half_width=rel_half_width,
-                        seed=seed, max_proposals=RESIDUAL_PROPOSALS if v < machine_speed_m_s else 200_000_000,
-                    ).mean_m,
+                        seed=seed, **kw,
+                    ).mean_m  # fmt: skip
+
+                # a residual motion is small, so few pixel pairs count: at most RESIDUAL_PROPOSALS drawn
+                row["ego_motion"] = _ego_effect(
+                    "depth_uncertainty", s, machine_speed_m_s, motion_error, dd,
+                    lambda v, dt_ms, dd=dd: dd(v, dt_ms, max_proposals=RESIDUAL_PROPOSALS),
                 )  # fmt: skip
         else:
             row["effect"] = {

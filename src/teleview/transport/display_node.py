@@ -97,11 +97,6 @@ def _yuv_to_rgb_matrix(kr: float, kb: float) -> np.ndarray:
     )
 
 
-#: (Y, U, V) - (16, 128, 128) that BT.601 decodes to the RGB that BT.709 decodes from the original (OpenCV converts
-#: with BT.601 only); its Y row mixes in chroma, its chroma rows only chroma
-BT601_FROM_BT709 = np.linalg.inv(_yuv_to_rgb_matrix(0.299, 0.114)) @ _yuv_to_rgb_matrix(0.2126, 0.0722)
-
-
 def i420_to_rgb(data, width: int, height: int, strides=None, offsets=None, bt709: bool = False) -> np.ndarray:
     """(H, W, 3) uint8 RGB from an I420 buffer (limited range); ``strides``/``offsets`` of the three planes as
     GStreamer lays them out (default: packed, GStreamer's layout when the width is a multiple of 8). BT.601 (SD) by
@@ -143,20 +138,6 @@ def _yuv_matrix_to_rgb(y, u, v, m, out):  # pragma: no cover - compiled
                     out[r, c, 0] = 0 if x0 < 0 else (255 if x0 > 255 else x0)
                     out[r, c, 1] = 0 if x1 < 0 else (255 if x1 > 255 else x1)
                     out[r, c, 2] = 0 if x2 < 0 else (255 if x2 > 255 else x2)
-
-
-def _bt601_equivalent(yuv: np.ndarray) -> np.ndarray:
-    """In place: packed I420 planes of a BT.709 image rewritten so that BT.601 decodes them to the same RGB."""
-    eh, ew = yuv.shape[0] * 2 // 3, yuv.shape[1]
-    chroma = yuv[eh:].reshape(2, eh // 2, ew // 2).astype(np.float32) - 128.0
-    m = BT601_FROM_BT709
-    dy = m[0, 1] * chroma[0] + m[0, 2] * chroma[1]
-    y = yuv[:eh].astype(np.float32) + cv2.resize(dy, (ew, eh), interpolation=cv2.INTER_NEAREST)
-    yuv[:eh] = np.clip(np.rint(y), 0, 255)
-    for k in (0, 1):
-        plane = 128.0 + m[1 + k, 1] * chroma[0] + m[1 + k, 2] * chroma[1]
-        yuv[eh:].reshape(2, eh // 2, ew // 2)[k] = np.clip(np.rint(plane), 0, 255)
-    return yuv
 
 
 def _packed_i420(data, w: int, h: int, strides=None, offsets=None) -> np.ndarray:
