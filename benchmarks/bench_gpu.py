@@ -61,7 +61,7 @@ def main(argv=None) -> None:
     from teleview.sim import MineDrift, SimConfig
     from teleview.views import PipelineConfig, ViewPipeline, tune_allocator
     from teleview.views import gpu as vgpu
-    from teleview.views._grids import resize_to
+    from teleview.geometry import resize_to
     from teleview.views.evaluate import sim_stream
 
     on_gpu = dgpu.available()
@@ -99,10 +99,10 @@ def main(argv=None) -> None:
         agree = {}
         srcs = {}
         for name, dense_cpu in res.depths.items():
-            dcam = pipe._depth_cams[name]
+            dcam = pipe.depth_camera(name)
             small = resize_to(frames[name].image, dcam.height, dcam.width)  # as the pipeline does (host)
-            ignore = work["masks_small"].get(name) if name == cam_a else None
-            sparse = work["sparse"][name]
+            ignore = work.masks_small.get(name) if name == cam_a else None
+            sparse = work.sparse[name]
             dense, ms = timed(dgpu.complete, sparse, small, ignore_colour=ignore)
             t["complete"] += ms
             dev = [xp.asarray(a) for a in (sparse, small)] + [None if ignore is None else xp.asarray(ignore)]
@@ -112,10 +112,10 @@ def main(argv=None) -> None:
             agree[f"{tag}complete_{name}_max_rel"] = float(r.max())
             agree[f"{tag}complete_{name}_p9999_rel"] = float(np.quantile(r, 0.9999))
             srcs[name] = small
-        dcam = pipe._depth_cams[cam_a]
+        dcam = pipe.depth_camera(cam_a)
         if res.augmented is not None:
             srcs[cam_a] = resize_to(res.augmented, dcam.height, dcam.width)
-        skip = {n: m for n, m in work["masks_small"].items() if n != cam_a}
+        skip = {n: m for n, m in work.masks_small.items() if n != cam_a}
         dev_srcs = {n: xp.asarray(a) for n, a in srcs.items()}
         dev_depths = {n: xp.asarray(a) for n, a in res.depths.items()}
         dev_skip = {n: xp.asarray(a) for n, a in skip.items()}
@@ -136,7 +136,7 @@ def main(argv=None) -> None:
     fused_error = None
     for i, (frames, scan) in enumerate(track(inputs, description="CPU pipeline + GPU stages")):
         res = pipe.process(frames, scan)
-        work = pipe._work  # the per-scan inputs the pipeline just used (sparse depth, occluder masks)
+        work = pipe.products  # the per-scan inputs the pipeline just used (sparse depth, occluder masks)
         row = {"cpu": dict(res.stage_ms)}
         row["gpu"], row["agreement"] = gpu_stages(frames, res, work, "")
         if (
@@ -176,7 +176,7 @@ def main(argv=None) -> None:
         ),
         "config": {
             "camera_px": [args.width, args.height],
-            "depth_px": [pipe._depth_cams[cam_a].width, pipe._depth_cams[cam_a].height],
+            "depth_px": [pipe.depth_camera(cam_a).width, pipe.depth_camera(cam_a).height],
             "novel_px": {n: [c.width, c.height] for n, c in pipe.novel_cameras.items()},
             "cameras": len(drift.rig.cameras),
             "lidar": [pipe.lidar.beams, pipe.lidar.columns],

@@ -48,7 +48,7 @@ def case(segments, width: int, height: int) -> dict:
             res = pipe.process(frames, scan)
             project_ms[label].append(res.stage_ms["project"])
             for n in drift.rig.cameras:
-                sparse, truth = pipe._work["sparse"][n], drift.ground_truth(n, t).depth
+                sparse, truth = pipe.products.sparse[n], drift.ground_truth(n, t).depth
                 ok = (sparse > 0) & (truth > 0)
                 errs.setdefault((n, label), []).append(np.abs(sparse[ok] - truth[ok]) / truth[ok])
     for n in drift.rig.cameras:

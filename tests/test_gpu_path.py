@@ -27,7 +27,7 @@ from teleview.geometry import CameraModel, as_transform
 from teleview.rig import CameraSpec, Rig
 from teleview.views import RenderConfig, fill_holes, render
 from teleview.views import gpu as vgpu
-from teleview.views._grids import resize_to
+from teleview.geometry import resize_to
 
 # Middlebury motorcycle at a quarter of full size (skimage.data.stereo_motorcycle docstring)
 MB_F_PX, MB_BASELINE_M, MB_DOFFS_PX, MB_CX, MB_CY = 994.978, 0.193001, 31.086, 311.193, 254.877
@@ -335,19 +335,19 @@ def sim_run():
 
 def test_sim_depths_and_novel_views_as_on_the_cpu(sim_run):
     drift, pipe, frames, res = sim_run
-    work = pipe._work  # the pipeline's per-scan inputs (sparse depth, occluder masks at depth resolution)
+    work = pipe.products  # the pipeline's per-scan inputs (sparse depth, occluder masks at depth resolution)
     cam_a = pipe.camera_a
     srcs = {}
     for name, dense in res.depths.items():
-        dcam = pipe._depth_cams[name]
+        dcam = pipe.depth_camera(name)
         small = resize_to(frames[name].image, dcam.height, dcam.width)
-        ignore = work["masks_small"].get(name) if name == cam_a else None
-        b = dgpu.complete(work["sparse"][name], small, ignore_colour=ignore, xp=np)
+        ignore = work.masks_small.get(name) if name == cam_a else None
+        b = dgpu.complete(work.sparse[name], small, ignore_colour=ignore, xp=np)
         assert_float32_agreement(dense, b, name)  # the pipeline's own completion, to float32 rounding
         srcs[name] = small
-    dcam = pipe._depth_cams[cam_a]
+    dcam = pipe.depth_camera(cam_a)
     srcs[cam_a] = resize_to(res.augmented, dcam.height, dcam.width)  # the occluder refilled in A
-    skip = {n: m for n, m in work["masks_small"].items() if n != cam_a}
+    skip = {n: m for n, m in work.masks_small.items() if n != cam_a}
     for vname, vcam in pipe.novel_cameras.items():
         a = render(pipe.rig, srcs, res.depths, vcam, pipe.config.render, skip)
         np.testing.assert_array_equal(a.image, res.novel[vname])  # these are the pipeline's inputs

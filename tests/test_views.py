@@ -306,7 +306,7 @@ def test_splat_cache_gives_the_full_splat_of_each_new_frame(drift):
     f0 = {n: drift.camera_frame(n, 0) for n in drift.rig.cameras}
     res = pipe.process(f0, drift.lidar_scan(0))
     depths = res.depths
-    skip = {n: m for n, m in pipe._work["masks_small"].items() if n != pipe.camera_a}
+    skip = {n: m for n, m in pipe.products.masks_small.items() if n != pipe.camera_a}
     view = pipe.novel_cameras["between"]
     cache: dict = {}
     maps = []

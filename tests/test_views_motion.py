@@ -45,7 +45,7 @@ def _sparse_errors(drift, pipe, frames, scan, t):
     pipe.process(frames, scan)
     out = {}
     for name in drift.rig.cameras:
-        sparse = pipe._work["sparse"][name]
+        sparse = pipe.products.sparse[name]
         truth = drift.ground_truth(name, t).depth
         ok = (sparse > 0) & (truth > 0)
         out[name] = np.abs(sparse[ok] - truth[ok]) / truth[ok]

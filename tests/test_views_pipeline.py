@@ -228,10 +228,11 @@ def test_gpu_backend_routes_completion_and_views_through_the_gpu_path(drift, pip
     """With the device check forced true, the pipeline calls depth.gpu.complete and views.gpu.render; those run
     with NumPy here (their own module finds no CUDA), so the serial CPU pipeline is the oracle: depths to float32
     rounding (numba's fastmath reorders a few float32 operations), views within 2 grey levels nearly everywhere."""
+    import teleview.depth.gpu as dgpu
     import teleview.views.pipeline as vp
 
     calls = {"complete": 0, "render": 0}
-    real_complete, real_render = vp.gpu_complete, vp.gpu_render
+    real_complete, real_render = dgpu.complete, vp.gpu_render
 
     def counted(name, fn):
         def wrapper(*args, **kwargs):
@@ -240,8 +241,8 @@ def test_gpu_backend_routes_completion_and_views_through_the_gpu_path(drift, pip
 
         return wrapper
 
-    monkeypatch.setattr(vp, "gpu_available", lambda: True)
-    monkeypatch.setattr(vp, "gpu_complete", counted("complete", real_complete))
+    monkeypatch.setattr(vp, "resolve_backend", lambda backend: "gpu")  # the device check, forced
+    monkeypatch.setattr(dgpu, "complete", counted("complete", real_complete))
     monkeypatch.setattr(vp, "gpu_render", counted("render", real_render))
     on_gpu = ViewPipeline(drift.rig, PipelineConfig(backend="gpu", threads=2), warm_up=False)
     assert on_gpu.backend == "gpu"
@@ -264,7 +265,7 @@ def test_depth_is_completed_once_per_scan_unless_asked_per_frame(drift):
     scan; with depth_per_frame it is completed again, guided by each frame. Oracle: depth.complete called on the
     same sparse depth with the frame the scan arrived with (the guide), at the depth resolution."""
     from teleview.depth import complete
-    from teleview.views._grids import resize_to
+    from teleview.geometry import resize_to
 
     per_scan = ViewPipeline(drift.rig, PipelineConfig(threads=1))
     per_frame = ViewPipeline(drift.rig, PipelineConfig(threads=1, depth_per_frame=True))
@@ -276,8 +277,8 @@ def test_depth_is_completed_once_per_scan_unless_asked_per_frame(drift):
     assert later.stage_ms["complete"] < first.stage_ms["complete"]
     # ... but the novel views use the new frame's colours
     assert not np.array_equal(later.novel["between"], first.novel["between"])
-    sparse = per_scan._work["sparse"]["cam_b"]
-    dcam = per_scan._depth_cams["cam_b"]
+    sparse = per_scan.products.sparse["cam_b"]
+    dcam = per_scan.depth_camera("cam_b")
     guide0 = resize_to(f0["cam_b"].image, dcam.height, dcam.width)
     np.testing.assert_array_equal(later.depths["cam_b"], complete(sparse, guide0, method="guided"))
     # per frame: guided by frame 5, which differs from frame 0 where the person moved

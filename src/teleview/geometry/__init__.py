@@ -1,7 +1,8 @@
-"""Pure-numpy geometry: camera models, rigid transforms, projection and rays. No IO, no other teleview imports."""
+"""Geometry: camera models, rigid transforms, projection, rays and pixel grids (numpy; OpenCV only to resample an
+image). No IO, no other teleview imports."""
 
 from .camera import FISHEYE, PINHOLE, CameraModel
-from .grids import normalised_grid
+from .grids import normalised_grid, resize_to
 from .transforms import (
     CAMERA_FROM_LIDAR_AXES,
     as_transform,
@@ -25,6 +26,7 @@ from .transforms import (
 __all__ = [
     "CameraModel",
     "normalised_grid",
+    "resize_to",
     "PINHOLE",
     "FISHEYE",
     "CAMERA_FROM_LIDAR_AXES",

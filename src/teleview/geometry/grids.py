@@ -1,13 +1,14 @@
-"""Cached per-pixel normalised rays of a camera (undistorted x/z, y/z at every pixel centre): the one ray grid the
-depth and view stages share."""
+"""Pixel grids of a camera at another resolution: the cached per-pixel normalised rays (undistorted x/z, y/z at
+every pixel centre, the one ray grid the depth and view stages share) and an image resampled to such a grid."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .camera import CameraModel
 
-__all__ = ["normalised_grid"]
+__all__ = ["normalised_grid", "resize_to"]
 
 _CACHE: dict[tuple[int, int, int], tuple[CameraModel, np.ndarray]] = {}
 
@@ -29,3 +30,17 @@ def normalised_grid(camera: CameraModel, height: int, width: int) -> np.ndarray:
         _CACHE.clear()
     _CACHE[key] = (camera, grid)
     return grid
+
+
+def resize_to(array: np.ndarray, height: int, width: int, nearest: bool = False) -> np.ndarray:
+    """``array`` (an image or a depth map) resized to ``height`` x ``width``: by area when shrinking colour,
+    bilinear when enlarging, nearest with ``nearest`` (depth); returned as is when already that size."""
+    if array.shape[0] == height and array.shape[1] == width:
+        return array
+    if nearest:
+        interp = cv2.INTER_NEAREST
+    elif array.shape[0] > height:
+        interp = cv2.INTER_AREA
+    else:
+        interp = cv2.INTER_LINEAR
+    return cv2.resize(array, (width, height), interpolation=interp)

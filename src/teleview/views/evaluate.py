@@ -334,7 +334,7 @@ def pipeline_speed(
 
     drift = MineDrift(SimConfig(seed=0).with_camera_size(width, height))
     inputs = sim_stream(drift, frames)
-    from .pipeline import tune_allocator
+    from .allocator import tune_allocator
 
     out: dict = {
         "size": [width, height],
@@ -410,7 +410,7 @@ def machine_info() -> dict:
 
 def run_all(data_dir: Path | None = None, quick: bool = False, progress=None) -> dict:
     """Every measurement; ``quick`` uses a smaller sim and fewer frames (for a smoke run)."""
-    from .pipeline import tune_allocator
+    from .allocator import tune_allocator
 
     out = {"machine": machine_info()}
     out["machine"]["malloc_tuned"] = tune_allocator()

@@ -21,7 +21,7 @@ arithmetic of :mod:`teleview.views.novel`'s numba kernels:
 With CuPy and ``teleview.depth.gpu.FUSED_KERNELS`` the splat is one kernel, :data:`SPLAT_SOURCE` (compiled and
 checked on the host in the tests, not yet run on a GPU).
 
-Source images of another size than their depth are resampled on the host with OpenCV (``_grids.resize_to``), as
+Source images of another size than their depth are resampled on the host with OpenCV (``geometry.resize_to``), as
 the CPU path does; the pipeline passes them at depth resolution already.
 """
 
@@ -33,13 +33,12 @@ import numpy as np
 
 from teleview.depth import gpu as _dgpu
 from teleview.depth.gpu import array_module, asnumpy
-from teleview.geometry import CameraModel
+from teleview.geometry import CameraModel, normalised_grid, resize_to
 from teleview.rig import Rig
 
-from ._grids import normalised_grid, resize_to
 from .novel import RenderConfig, RenderResult
 
-__all__ = ["render", "fill_holes"]
+__all__ = ["render", "fill_holes", "resolve_backend"]
 
 _F32 = np.float32
 _EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -402,3 +401,18 @@ def render(
     if to_host:
         image, depth, covered = asnumpy(image), asnumpy(depth), asnumpy(covered)
     return RenderResult(image, depth, covered, n_holes, used)
+
+
+def resolve_backend(backend: str) -> str:
+    """ "cpu" or "gpu" for a PipelineConfig.backend value."""
+    if backend not in ("auto", "cpu", "gpu"):
+        raise ValueError(f"PipelineConfig.backend must be 'auto', 'cpu' or 'gpu', got {backend!r}")
+    if backend == "cpu":
+        return "cpu"
+    present = _dgpu.available()
+    if backend == "gpu" and not present:
+        raise ValueError(
+            "PipelineConfig.backend='gpu' needs CuPy and a CUDA device (pip install -e '.[gpu]'); "
+            "none was found: use backend='auto' or 'cpu'"
+        )
+    return "gpu" if present else "cpu"

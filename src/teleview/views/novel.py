@@ -18,12 +18,19 @@ import cv2
 import numpy as np
 from numba import njit
 
-from teleview.geometry import CameraModel
+from teleview.geometry import CameraModel, look_at, normalised_grid, resize_to
 from teleview.rig import Rig
 
-from ._grids import normalised_grid, resize_to
-
-__all__ = ["RenderConfig", "RenderResult", "Splat", "render", "splat_camera", "compose", "fill_holes"]
+__all__ = [
+    "RenderConfig",
+    "RenderResult",
+    "Splat",
+    "render",
+    "splat_camera",
+    "compose",
+    "fill_holes",
+    "default_novel_cameras",
+]
 
 
 @dataclass(frozen=True)
@@ -575,3 +582,26 @@ def _render_from_map(rig, frames, depths, camera, config, skip, cache, names) ->
     stacked = np.stack(colours)
     _blend_gather(kept["src"], kept["sw"], kept["weights"], stacked.reshape(len(colours), -1, 3), image)
     return _finish(image, kept["depth"], kept["covered"], camera, config, kept["n_cameras"])
+
+
+def default_novel_cameras(rig: Rig, camera_a: str, scale: float = 0.5) -> dict[str, CameraModel]:
+    """The two default virtual cameras, with camera A's intrinsics scaled by ``scale``.
+
+    ``behind``: 4 m behind and 1.5 m above the cameras' mean centre, looking at a point 10 m ahead on the
+    machine's axis at camera height; ``between``: at the cameras' mean centre with camera A's orientation.
+    """
+    base = rig.camera(camera_a).scaled(scale)
+    centres = np.array([spec.model.centre_in_world for spec in rig.cameras.values()])
+    mid = centres.mean(axis=0)
+    fwd = rig.camera(camera_a).world_from_camera[:3, 2].copy()
+    fwd[2] = 0.0
+    n = np.linalg.norm(fwd)
+    fwd = np.array([1.0, 0.0, 0.0]) if n < 1e-6 else fwd / n
+    eye = mid - 4.0 * fwd + np.array([0.0, 0.0, 1.5])
+    target = mid + 10.0 * fwd
+    between = rig.camera(camera_a).world_from_camera.copy()
+    between[:3, 3] = mid
+    return {
+        "behind": base.with_pose(look_at(eye, target)),
+        "between": base.with_pose(between),
+    }

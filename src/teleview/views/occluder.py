@@ -25,9 +25,8 @@ from teleview.depth.occluders import (
     points_in_occluders,
 )
 from teleview.depth.projection import pixel_from_normalised
-from teleview.geometry import CameraModel
+from teleview.geometry import CameraModel, normalised_grid
 
-from ._grids import normalised_grid
 from .novel import fill_holes
 
 __all__ = [

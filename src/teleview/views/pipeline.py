@@ -34,36 +34,23 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from teleview.depth import (
-    CompletionConfig,
-    GroundPlane,
-    PierceConfig,
-    TemporalFilter,
-    TemporalFilterConfig,
-    complete,
-    fit_ground_plane,
-    project_scan,
-    remove_behind_boxes,
-    remove_pierce_through,
-    seed_ground,
-    window_for,
-)
-from teleview.depth.gpu import available as gpu_available
-from teleview.depth.gpu import complete as gpu_complete
-from teleview.depth.occluders import OccluderConfig, lidar_points_in_rig, occluder_mask, points_in_occluders
-from teleview.geometry import CameraModel, invert, look_at, transform_points
-from teleview.motion import EgoMotion, points_at_time
+from teleview.depth import TemporalFilter
+from teleview.depth.scan_products import ScanContext, ScanProducts, products_key, scan_products
+from teleview.depth.stages import StageRunner, elapsed_ms, timed
+from teleview.geometry import CameraModel, invert, transform_points
+from teleview.motion import EgoMotion
 from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
 
-from ._grids import normalised_grid, resize_to
+from .allocator import tune_allocator
 from .gpu import render as gpu_render
-from .novel import RenderConfig, render
+from .gpu import resolve_backend
+from .novel import default_novel_cameras, render
 from .occluder import remove_occluder
+from .pipeline_io import STAGES, Flag, PipelineConfig, ViewResult
 
 __all__ = [
     "Flag",
@@ -75,148 +62,12 @@ __all__ = [
     "tune_allocator",
 ]
 
-STAGES = ("filter", "project", "pierce", "ground", "complete", "occluder", "novel")
-
-
-@dataclass(frozen=True)
-class PipelineConfig:
-    """What the pipeline does and at which resolution.
-
-    ``augmented_camera``/``helper_camera``: camera A (its occluder removed) and camera B (refills it); ``None``
-    picks the rig's first and second camera. ``depth_scale``: depth images are computed at this fraction of each
-    camera's resolution. ``novel_scale``: novel views at this fraction of camera A's resolution.
-    ``max_scan_age_ms``: a scan older than this (against the newest frame) is still used but flagged stale.
-    ``threads``: the cameras' completions and the novel views each run in this many threads (1 = one after
-    another, each completion then splitting its large levels over ``completion_config.threads``). The output does
-    not depend on it.
-    ``depth_per_frame``: False (default): each camera's depth is completed once per scan, guided by the camera's
-    frame that the scan arrived with, and kept until the next scan (the sparse depth changes only with the scan,
-    and the guide image closest to the scan's time is the one whose edges agree with its points); True: completed
-    again for every frame, guided by that frame.
-    ``backend``: ``"cpu"`` (numba/OpenCV), ``"gpu"`` (completion and novel views through CuPy,
-    :mod:`teleview.depth.gpu` and :mod:`teleview.views.gpu`; refused when CuPy or a CUDA device is missing) or
-    ``"auto"`` (the GPU when one is present, else the CPU).
-    """
-
-    augmented_camera: str | None = None
-    helper_camera: str | None = None
-    lidar: str | None = None
-    depth_scale: float = 0.5
-    novel_scale: float = 0.5
-    completion: str = "guided"
-    filter: TemporalFilterConfig = field(default_factory=TemporalFilterConfig)
-    pierce: PierceConfig | None = None
-    completion_config: CompletionConfig = field(default_factory=CompletionConfig)
-    occluder: OccluderConfig | None = None
-    render: RenderConfig = field(default_factory=RenderConfig)
-    max_scan_age_ms: float = 250.0
-    threads: int = 2
-    depth_per_frame: bool = False
-    backend: str = "auto"
-
-
-class Flag(str):
-    """One thing that went wrong or was missing in a frame: its text (``"stale_scan: 310 ms old"``) with its
-    ``kind``, the fixed word before the colon (``"stale_scan"``), for counting and tests."""
-
-    __slots__ = ()
-
-    @property
-    def kind(self) -> str:
-        return self.split(":", 1)[0]
-
-
-@dataclass(frozen=True, eq=False)
-class ViewResult:
-    """One frame's output.
-
-    ``augmented`` (H, W, 3) uint8 camera A with the occluder removed (camera A's frame as is when that stage is
-    off; ``None`` without a frame of A); ``novel`` name -> (h, w, 3) uint8; ``depths`` camera -> dense (h, w)
-    float32 metres at ``depth_scale``; ``occluder_mask`` camera A's occluder pixels; ``stage_ms`` per stage and
-    ``total``; ``counts`` (points, filled drop-outs, pierce-through removed, refilled pixels, ...); ``flags``
-    what went wrong or was missing (:class:`Flag`; empty when all is well); ``scan_seq`` the scan used.
-    """
-
-    augmented: np.ndarray | None
-    novel: dict[str, np.ndarray]
-    depths: dict[str, np.ndarray]
-    occluder_mask: np.ndarray | None
-    stage_ms: dict[str, float]
-    counts: dict[str, int]
-    flags: list[str]
-    scan_seq: int | None
-    frame_ns: int | None
-
-
-def default_novel_cameras(rig: Rig, camera_a: str, scale: float = 0.5) -> dict[str, CameraModel]:
-    """The two default virtual cameras, with camera A's intrinsics scaled by ``scale``.
-
-    ``behind``: 4 m behind and 1.5 m above the cameras' mean centre, looking at a point 10 m ahead on the
-    machine's axis at camera height; ``between``: at the cameras' mean centre with camera A's orientation.
-    """
-    base = rig.camera(camera_a).scaled(scale)
-    centres = np.array([spec.model.centre_in_world for spec in rig.cameras.values()])
-    mid = centres.mean(axis=0)
-    fwd = rig.camera(camera_a).world_from_camera[:3, 2].copy()
-    fwd[2] = 0.0
-    n = np.linalg.norm(fwd)
-    fwd = np.array([1.0, 0.0, 0.0]) if n < 1e-6 else fwd / n
-    eye = mid - 4.0 * fwd + np.array([0.0, 0.0, 1.5])
-    target = mid + 10.0 * fwd
-    between = rig.camera(camera_a).world_from_camera.copy()
-    between[:3, 3] = mid
-    return {
-        "behind": base.with_pose(look_at(eye, target)),
-        "between": base.with_pose(between),
-    }
-
-
-def tune_allocator() -> bool:
-    """Keep freed memory in the process (glibc ``mallopt``): per-frame image buffers then stop paying page faults.
-
-    Process-wide, so it is the application's choice (the demo and the benchmark call it); returns False where
-    glibc is not there.
-    """
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    ok = libc.mallopt(m_mmap_threshold, 512 * 1024 * 1024) == 1
-    return libc.mallopt(m_trim_threshold, 1024 * 1024 * 1024) == 1 and ok
-
-
-def _resolve_backend(backend: str) -> str:
-    """ "cpu" or "gpu" for a PipelineConfig.backend value."""
-    if backend not in ("auto", "cpu", "gpu"):
-        raise ValueError(f"PipelineConfig.backend must be 'auto', 'cpu' or 'gpu', got {backend!r}")
-    if backend == "cpu":
-        return "cpu"
-    present = gpu_available()
-    if backend == "gpu" and not present:
-        raise ValueError(
-            "PipelineConfig.backend='gpu' needs CuPy and a CUDA device (pip install -e '.[gpu]'); "
-            "none was found: use backend='auto' or 'cpu'"
-        )
-    return "gpu" if present else "cpu"
-
-
-def _capture(fn, *args):
-    """(True, fn(*args)) or (False, the exception it raised)."""
-    try:
-        return True, fn(*args)
-    except Exception as exc:  # reported by the caller as a stage failure
-        return False, exc
-
-
-def _ms(t0: float) -> float:
-    return (time.perf_counter() - t0) * 1e3
-
 
 class ViewPipeline:
-    """All view-generation stages for one rig. Not thread-safe: one caller feeds it frames in time order."""
+    """All view-generation stages for one rig. Not thread-safe: one caller feeds it frames in time order.
+
+    ``products``: the :class:`~teleview.depth.scan_products.ScanProducts` of the scan in use (None before the
+    first frame); ``errors``: stage name -> how many times it failed."""
 
     #: a machine slower than this (m/s, and deg/s of turn) counts as standing: the temporal filter runs
     STANDING_M_S, STANDING_DEG_S = 0.05, 0.5
@@ -231,15 +82,18 @@ class ViewPipeline:
         self.config = config
         #: the rig's motion (None: a standing rig); see the module's docstring
         self.ego = ego
-        self.backend = _resolve_backend(config.backend)
+        self.backend = resolve_backend(config.backend)
         self.enabled: dict[str, bool] = {s: True for s in STAGES}
         self.rig_changes = 0
+        self.runner = StageRunner(config.threads)
         self._bind(rig)
-        self._pool = None
         self.frames_processed = 0
-        self.errors: dict[str, int] = {}
         if warm_up:
             self.warm_up()
+
+    @property
+    def errors(self) -> dict[str, int]:
+        return self.runner.errors
 
     def _bind(self, rig: Rig) -> None:
         """Everything that depends on the rig; the lidar history and every per-scan cache start empty."""
@@ -255,48 +109,44 @@ class ViewPipeline:
             if n is not None:
                 rig.camera(n)  # raises KeyError naming the rig's cameras
         lidar = rig.lidar(config.lidar or next(iter(rig.lidars)))
+        ctx = ScanContext.for_rig(
+            rig,
+            camera_a,
+            lidar,
+            config.depth_scale,
+            config.pierce,
+            config.occluder,
+            config.completion,
+            config.completion_config,
+            self.backend,
+        )
         # nothing above changed the pipeline: a rig it cannot use leaves it as it was
-        self.rig, self.camera_a, self.camera_b, self.lidar = rig, camera_a, camera_b, lidar
+        self.rig, self.camera_a, self.camera_b, self.lidar, self.scan_context = (
+            rig,
+            camera_a,
+            camera_b,
+            lidar,
+            ctx,
+        )
         self.filter = TemporalFilter.for_lidar(self.lidar, config.filter)
         self.novel_cameras: dict[str, CameraModel] = default_novel_cameras(
             rig, self.camera_a, config.novel_scale
         )
-        s = config.depth_scale
-        self._depth_cams = {
-            n: spec.model.scaled(s) if s != 1 else spec.model for n, spec in rig.cameras.items()
-        }
-        self._camera_from_lidar = {
-            n: cam.camera_from_world @ self.lidar.rig_from_lidar for n, cam in self._depth_cams.items()
-        }
-        self._pierce = {
-            n: config.pierce
-            or window_for(cam, self.lidar.columns, self.lidar.beams, self.lidar.vertical_fov_deg)
-            for n, cam in self._depth_cams.items()
-        }
-        if config.occluder is not None:
-            self._occ_cfg = config.occluder
-        else:
-            p = window_for(
-                rig.camera(self.camera_a), self.lidar.columns, self.lidar.beams, self.lidar.vertical_fov_deg
-            )
-            self._occ_cfg = OccluderConfig(close_px=(p.half_width_px, p.half_height_px))
-        for n, spec in rig.cameras.items():  # ray grids used per frame, computed once
-            normalised_grid(spec.model, spec.model.height, spec.model.width)
-            normalised_grid(spec.model, self._depth_cams[n].height, self._depth_cams[n].width)
+        self._forget_scans()
+
+    def _forget_scans(self) -> None:
         self._scan: Scan | None = None
         self._scan_counts: dict[str, int] = {}
         #: the ego-motion's trajectory for the current scan's work (None: the rig is taken as standing)
         self._traj = None
-        self._plane: GroundPlane | None = None
-        self._work: dict | None = None
-        self._work_key: tuple | None = None
-        #: camera -> (the scan work's key it was completed for, dense depth)
+        self.products: ScanProducts | None = None
+        #: camera -> (the products' key it was completed for, dense depth)
         self._dense: dict[str, tuple[tuple, np.ndarray]] = {}
         #: novel view -> its splat cache (views.novel.splat_camera)
         self._splats: dict[str, dict] = {}
         #: the occluder refill's geometry (views.occluder.remove_occluder)
         self._refill: dict = {}
-        #: camera -> its frame at depth resolution, made this frame by the scan work's completion
+        #: camera -> its frame at depth resolution, made this frame by the scan's completion
         self._fresh_smalls: dict[str, np.ndarray] = {}
 
     def set_rig(self, rig: Rig) -> None:
@@ -328,7 +178,7 @@ class ViewPipeline:
     def depth_camera(self, name: str) -> CameraModel:
         """Camera ``name`` at the depth resolution (``depth_scale`` of its own): the size and intrinsics of its
         entry in :attr:`ViewResult.depths`."""
-        return self._depth_cams[name]
+        return self.scan_context.depth_cams[name]
 
     # -- control ----------------------------------------------------------------------------------------------
     def set_novel_pose(
@@ -344,10 +194,10 @@ class ViewPipeline:
 
     #: what one scan's work leaves for the frames: handed from a pipeline that works on scans to one that makes
     #: the views (:meth:`handoff`, :meth:`adopt`)
-    _SCAN_STATE = ("_scan", "_scan_counts", "_plane", "_work", "_work_key", "_dense", "_splats", "_refill")
+    _SCAN_STATE = ("_scan", "_scan_counts", "products", "_dense", "_splats", "_refill")
 
     def handoff(self) -> dict:
-        """This pipeline's state of its last scan (the scan, its work, completed depths and the views' kept
+        """This pipeline's state of its last scan (the scan, its products, completed depths and the views' kept
         geometry), for another pipeline of the same rig to :meth:`adopt`; this one starts new caches, so it never
         changes what it handed over."""
         state = {k: getattr(self, k) for k in self._SCAN_STATE}
@@ -363,13 +213,7 @@ class ViewPipeline:
     def reset(self) -> None:
         """Forget the lidar history (after a seek or a gap in the stream)."""
         self.filter.reset()
-        self._scan = None
-        self._scan_counts = {}
-        self._traj = None
-        self._work = None
-        self._work_key = None
-        self._dense = {}
-        self._splats, self._refill = {}, {}
+        self._forget_scans()
 
     def warm_up(self) -> None:
         """Run every stage once on synthetic data of the real sizes, so no frame of the stream waits for numba."""
@@ -399,171 +243,12 @@ class ViewPipeline:
             self.process(frames, scan)
         self.process(frames, None)  # a frame between scans: the kept depth and splats
         self.filter, self._scan, self.frames_processed = state
-        self._work, self._work_key, self._dense, self._splats, self._refill = None, None, {}, {}, {}
+        self.products, self._dense, self._splats, self._refill = None, {}, {}, {}
 
     # -- the loop ---------------------------------------------------------------------------------------------
-    def _stage(self, name, flags, fn, *args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except Exception as exc:  # the live loop never dies of one bad input: count it, flag it, go on
-            self.errors[name] = self.errors.get(name, 0) + 1
-            flags.append(f"{name}_failed: {type(exc).__name__}: {exc}")
-            return None
-
-    def _get_pool(self):
-        if self._pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = ThreadPoolExecutor(self.config.threads, thread_name_prefix="teleview-views")
-        return self._pool
-
-    def _stage_many(self, name, flags, jobs: dict) -> dict:
-        """Run ``jobs`` (key -> (fn, args)) as one stage, in parallel threads when there are several; like
-        :meth:`_stage`, a job that raises is counted and flagged and left out of the result."""
-        if len(jobs) > 1 and self.config.threads > 1:
-            pool = self._get_pool()
-            futures = {k: pool.submit(_capture, fn, *args) for k, (fn, args) in jobs.items()}
-            done = {k: f.result() for k, f in futures.items()}
-        else:
-            done = {k: _capture(fn, *args) for k, (fn, args) in jobs.items()}
-        out = {}
-        for k, (ok, value) in done.items():
-            if ok:
-                if value is not None:
-                    out[k] = value
-            else:
-                self.errors[name] = self.errors.get(name, 0) + 1
-                flags.append(f"{name}_failed: {type(value).__name__}: {value}")
-        return out
-
-    def _complete_one(
-        self, name: str, img: np.ndarray, sparse: np.ndarray, ignore: np.ndarray | None, threaded: bool
-    ):
-        """(frame at depth resolution, dense depth) of one camera; ``threaded``: the cameras already run in
-        parallel, so the completion itself stays in one thread."""
-        cfg = self.config
-        small = self._small(name, img)
-        ccfg = cfg.completion_config
-        if threaded and ccfg.threads != 1:
-            ccfg = replace(ccfg, threads=1)
-        dense = (gpu_complete if self.backend == "gpu" else complete)(
-            sparse,
-            small,
-            method=cfg.completion,
-            config=ccfg,
-            ignore_colour=ignore if cfg.completion == "guided" else None,
-        )
-        return small, dense
-
-    def _small(self, name: str, img: np.ndarray) -> np.ndarray:
-        """The frame at depth resolution (the novel views' source image)."""
-        dcam = self._depth_cams[name]
-        return resize_to(img, dcam.height, dcam.width)
-
-    def _mask_a(self, occ_pts, flags):
-        """(camera A's full-size occluder mask, read-only as it is kept for the scan, or None; ms)."""
-        t0 = time.perf_counter()
-        rig = self.rig
-        mask_a = self._stage(
-            "occluder",
-            flags,
-            occluder_mask,
-            occ_pts,
-            rig.camera(self.camera_a),
-            config=self._occ_cfg,
-            boxes=rig.occluders,
-        )
-        if mask_a is not None:
-            mask_a.setflags(
-                write=False
-            )  # kept for the scan: read-only, so its geometry is cached by identity
-        return mask_a, _ms(t0)
-
-    def _camera_work(
-        self, name, pts_lidar, times, occ, occ_pts, plane, cur, flags, image=None, frame_ns=None
-    ):
-        """One camera's share of the scan work: projection (with ``frame_ns``, of the points moved to that time by
-        the ego-motion), pierce-through removal, ground seeds, occluder mask at depth resolution, and with ``image``
-        (the frame the scan arrived with) the depth completion. Returns (sparse depth or None, mask or None,
-        counts, ms per stage, points removed, (small frame, dense) or None)."""
-        rig, en, dcam = self.rig, self.enabled, self._depth_cams[name]
-        counts: dict[str, int] = {}
-        ms = {"project": 0.0, "pierce": 0.0, "ground": 0.0, "occluder": 0.0}
-        removed = 0
-        use, tt, fixed = pts_lidar, times, occ
-        if occ is not None and name == self.camera_a:
-            use, tt, fixed = pts_lidar[~occ], times[~occ], None  # depth of what lies behind the occluder
-        t0 = time.perf_counter()
-        traj = self._traj
-        if frame_ns is not None and traj is not None and use.shape[0]:
-            moved = self._stage(
-                "motion", flags, points_at_time, use, tt, traj, self.lidar.rig_from_lidar, frame_ns, fixed
-            )
-            if moved is not None:
-                use = moved.astype(np.float32)
-                counts[f"{name}_motion_compensated"] = 1
-        proj = self._stage("project", flags, project_scan, use, dcam, self._camera_from_lidar[name], tt)
-        ms["project"] += _ms(t0)
-        if proj is None:
-            return None, None, counts, ms, 0, None
-        counts[f"{name}_projected"] = proj.n_pixels
-        counts[f"{name}_behind"] = proj.n_behind
-        if proj.no_overlap and cur is not None and pts_lidar.shape[0]:
-            flags.append(f"no_lidar_overlap: {name}")
-        sparse = proj.depth
-        t0 = time.perf_counter()
-        if en["pierce"]:
-            pr = self._stage("pierce", flags, remove_pierce_through, sparse, self._pierce[name])
-            if pr is not None:
-                sparse = pr.depth
-                removed += pr.n_removed
-        if en["pierce"] and occ is not None and name != self.camera_a:
-            present = {
-                k: b
-                for k, b in rig.occluders.items()
-                if int(points_in_occluders(occ_pts, [b], self._occ_cfg.point_margin_m).sum())
-                >= self._occ_cfg.min_points
-            }
-            if present:  # points behind the occluder as this camera sees it (the lidar may barely see it)
-                pb = self._stage("pierce", flags, remove_behind_boxes, sparse, dcam, present)
-                if pb is not None:
-                    sparse = pb.depth
-                    removed += pb.n_removed
-        ms["pierce"] += _ms(t0)
-        if plane is not None:
-            t0 = time.perf_counter()
-            if sparse is proj.depth:
-                sparse = sparse.copy()
-            grid = normalised_grid(rig.camera(name), dcam.height, dcam.width)
-            seeds = self._stage("ground", flags, seed_ground, sparse, dcam, grid, plane)
-            counts[f"{name}_ground_seeds"] = int(seeds or 0)
-            ms["ground"] += _ms(t0)
-        mask = None
-        if occ_pts.shape[0]:
-            t0 = time.perf_counter()
-            mask = self._stage(
-                "occluder",
-                flags,
-                occluder_mask,
-                occ_pts,
-                rig.camera(name),
-                dcam.height,
-                dcam.width,
-                self._occ_cfg,
-                rig.occluders,
-            )
-            ms["occluder"] += _ms(t0)
-        completed = None
-        if image is not None:
-            t0 = time.perf_counter()
-            ignore = mask if name == self.camera_a else None
-            completed = self._stage("complete", flags, self._complete_one, name, image, sparse, ignore, True)
-            ms["complete"] = _ms(t0)
-        return sparse, mask, counts, ms, removed, completed
-
     def _ego_scan(self, scan: Scan, flags: list[str]) -> bool:
         """Give the scan to the ego-motion (odometry registers it); whether the machine moves at its time. The
-        trajectory the scan's points are moved with is kept for its work (``_traj``)."""
+        trajectory the scan's points are moved with is kept for its products (``_traj``)."""
         ego = self.ego
         try:
             pose = ego.add_scan(scan)
@@ -582,156 +267,170 @@ class ViewPipeline:
             np.linalg.norm(v) > self.STANDING_M_S or np.degrees(np.linalg.norm(w)) > self.STANDING_DEG_S
         )
 
-    def _scan_work(
-        self,
-        cur: Scan | None,
-        stage_ms: dict[str, float],
-        images: Mapping | None = None,
-        frame_times: Mapping[str, int] | None = None,
-    ) -> dict:
-        """Everything that depends on the scan only (not on the frames): done once per scan and kept.
-
-        Rig-frame points, the occluder's points and masks, the ground plane, and per camera the projected,
-        de-pierced and ground-seeded sparse depth. Stage times are added to ``stage_ms`` when computed.
-        """
-        en = self.enabled
-        key = (
-            None if cur is None else (cur.seq, cur.capture_ns, id(cur)),
-            en["occluder"],
-            en["pierce"],
-            en["ground"],
-        )
-        if self._work is not None and self._work_key == key:
-            return self._work
-        rig, flags, counts = self.rig, [], {}
-        if cur is None:
-            flags.append("no_scan")
-            pts_lidar = np.zeros((0, 3), np.float32)
-            times = np.zeros(0, np.int64)
+    def _filter_scan(self, scan: Scan | None, flags: list[str]) -> None:
+        """A new scan through the temporal filter (bypassed on the move); ``_scan`` is the scan the views use."""
+        if scan is None:
+            return
+        moving = self.ego is not None and self._ego_scan(scan, flags)
+        if (
+            self.enabled["filter"] and moving
+        ):  # the filter assumes a standing rig: a scan taken on the move passes
+            self.filter.reset()
+            self._scan, self._scan_counts = scan, {"filter_bypassed_moving": 1}
+        elif self.enabled["filter"]:
+            fs = self.runner.one("filter", flags, self.filter.update, scan)
+            if fs is None:
+                self._scan = scan
+                return
+            self._scan = fs.scan
+            self._scan_counts = {
+                "scan_invalid": fs.n_invalid,
+                "scan_unindexed": fs.n_unindexed,
+                "filter_resets": fs.n_reset,
+                "filter_filled": fs.n_filled,
+            }
         else:
-            pts_lidar, times = cur.points, cur.time_ns
-        counts["scan_points"] = int(pts_lidar.shape[0])
-        if pts_lidar.shape[0] == 0 and cur is not None:
-            flags.append("empty_scan")
-        t0 = time.perf_counter()
-        use_boxes = en["occluder"] and bool(rig.occluders)
-        pts_all, finite, occ_all = lidar_points_in_rig(
-            pts_lidar,
-            self.lidar.rig_from_lidar,
-            rig.occluders if use_boxes else None,
-            self._occ_cfg.point_margin_m,
-        )
-        if not finite.all():
-            counts["scan_nonfinite"] = int((~finite).sum())
-        occ = occ_all if use_boxes else None
-        counts["occluder_points"] = 0 if occ is None else int(occ.sum())
-        occ_pts = pts_all[occ] if occ is not None else np.zeros((0, 3))
-        stage_ms["occluder"] += _ms(t0)
+            self._scan, self._scan_counts = scan, {}
 
-        t0 = time.perf_counter()
-        plane = None
-        if en["ground"] and cur is not None:
-            # the finite points outside the occluder (pts_all is NaN where a point is not finite)
-            plane = self._stage(
-                "ground", flags, fit_ground_plane, pts_all, select=None if occ is None else ~occ
-            )
-            if plane is None and pts_lidar.shape[0]:
-                flags.append("no_ground_plane")
-        stage_ms["ground"] += _ms(t0)
-
-        sparse_by_cam: dict[str, np.ndarray] = {}
-        masks_small: dict[str, np.ndarray] = {}
-        # per camera (in parallel threads: the kernels release the GIL), and camera A's full-size occluder mask;
-        # each camera's depth is completed in the same job, guided by the frame the scan arrived with
+    def _products(self, cur, stage_ms, images, frame_times) -> ScanProducts:
+        """The products of scan ``cur``: kept while the scan and the stages switched on stay the same, else made
+        now (each camera's depth completed with its frame in ``images`` unless ``depth_per_frame``)."""
+        key = products_key(cur, self.enabled)
+        if self.products is not None and self.products.key == key:
+            return self.products
         guides = {} if images is None or self.config.depth_per_frame else images
-        at = frame_times if self._traj is not None and cur is not None and frame_times else {}
-        jobs = {
-            name: (
-                self._camera_work,
-                (name, pts_lidar, times, occ, occ_pts, plane, cur, flags, guides.get(name), at.get(name)),
-            )
-            for name in rig.cameras
-        }
-        if counts["occluder_points"]:
-            jobs[None] = (self._mask_a, (occ_pts, flags))
-        done = self._stage_many("scan", flags, jobs)
-        mask_a, ms_a = done.pop(None, (None, 0.0))
-        stage_ms["occluder"] += ms_a
-        removed_total = 0
-        parallel = self.config.threads > 1 and len(jobs) > 1
-        per_stage: dict[str, list[float]] = {}
-        for name in rig.cameras:
-            if name not in done:
-                continue
-            sparse, mask, cam_counts, ms, removed, completed = done[name]
-            counts.update(cam_counts)
-            if completed is not None:
-                self._fresh_smalls[name], dense = completed
-                if dense is not None:
-                    self._dense[name] = (key, dense)
-            removed_total += removed
-            for stage, v in ms.items():
-                per_stage.setdefault(stage, []).append(v)
-            if sparse is not None:
-                sparse_by_cam[name] = sparse
-            if mask is not None:
-                masks_small[name] = mask
-        for stage, v in per_stage.items():  # cameras side by side: the slowest camera's time of each stage
-            stage_ms[stage] += max(v) if parallel else sum(v)
-        counts["pierce_removed"] = removed_total
-        self._plane = plane
-        self._work = {
-            "counts": counts,
-            "flags": flags,
-            "sparse": sparse_by_cam,
-            "masks_small": masks_small,
-            "mask_a": mask_a,
-        }
-        self._work_key = key
-        return self._work
+        traj = self._traj if cur is not None else None
+        p = scan_products(self.scan_context, cur, self.runner, self.enabled, traj, guides, frame_times)
+        for stage, ms in p.stage_ms.items():
+            stage_ms[stage] += ms
+        for name, (small, dense) in p.completed.items():
+            self._fresh_smalls[name] = small
+            if dense is not None:
+                self._dense[name] = (key, dense)
+        self.products = p
+        return p
 
-    def _occluder(self, images, depths, work, flags, counts):
-        """(camera A's frame with its occluder refilled from B, A's occluder mask); A's frame as is without one."""
-        rig = self.rig
-        augmented = images.get(self.camera_a)
-        mask_a = None
-        if augmented is not None and work["mask_a"] is not None:
-            mask_a = work["mask_a"]
-            masks_small = work["masks_small"]
-            if self.camera_a in depths:
-                b = self.camera_b
-                have_b = b is not None and b in images and b in depths
-                res = self._stage(
-                    "occluder",
-                    flags,
-                    remove_occluder,
-                    augmented,
-                    rig.camera(self.camera_a),
-                    depths[self.camera_a],
-                    mask_a,
-                    images[b] if have_b else None,
-                    rig.camera(b) if have_b else None,
-                    depths[b] if have_b else None,
-                    masks_small.get(b) if have_b else None,
-                    self._occ_cfg,
-                    self._refill,
+    def _frames(self, frames, flags) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+        """The images of the rig's cameras with the right shape, and their capture times (ns)."""
+        images: dict[str, np.ndarray] = {}
+        frame_times: dict[str, int] = {}
+        for name, spec in self.rig.cameras.items():
+            fr = frames.get(name) if frames is not None else None
+            if fr is None:
+                flags.append(f"missing_frame: {name}")
+                continue
+            if isinstance(fr, Frame) and fr.rig is not None and fr.rig is not self.rig:
+                flags.append(
+                    f"other_rig_frame: {name} was captured with rig {fr.rig.name!r}, not {self.rig.name!r}"
                 )
-                if res is not None:
-                    augmented = res.image
-                    counts["occluder_pixels"] = res.n_refilled + res.n_unseen
-                    counts["occluder_refilled"] = res.n_refilled
-                    counts["occluder_unseen"] = res.n_unseen
-                if not have_b:
-                    flags.append("occluder_no_helper_camera")
+                continue
+            img = fr.image if isinstance(fr, Frame) else np.asarray(fr)
+            if img.shape != (spec.model.height, spec.model.width, 3) or img.dtype != np.uint8:
+                flags.append(
+                    f"bad_frame: {name} is {img.shape} {img.dtype}, expected "
+                    f"({spec.model.height}, {spec.model.width}, 3) uint8"
+                )
+                continue
+            images[name] = img
+            if isinstance(fr, Frame):
+                frame_times[name] = fr.capture_ns
+        return images, frame_times
+
+    def _depths(self, images, products: ScanProducts, flags) -> tuple[dict, dict]:
+        """(camera -> dense depth, camera -> frame at depth resolution): the scan's completed depths, or completed
+        now (``depth_per_frame``, or a camera the scan's completion did not get a frame of)."""
+        cfg, ctx, key = self.config, self.scan_context, products.key
+        depths: dict[str, np.ndarray] = {}
+        smalls: dict[str, np.ndarray] = {}  # frames at depth resolution, shared with the novel views
+        jobs = {}
+        for name, img in images.items():
+            sparse = products.sparse.get(name)
+            if sparse is None:
+                continue
+            kept = self._dense.get(name)
+            if not cfg.depth_per_frame and kept is not None and kept[0] == key:
+                depths[name] = kept[1]
+                if name in self._fresh_smalls:  # completed with the scan's products just now
+                    smalls[name] = self._fresh_smalls[name]
+                elif not (name == self.camera_a and products.mask_a is not None):
+                    # (camera A's novel-view source is its refilled frame, resized after the occluder stage)
+                    jobs[name] = (ctx.small, (name, img))
+                continue
+            ignore = products.masks_small.get(name) if name == self.camera_a else None
+            jobs[name] = (ctx.complete, (name, img, sparse, ignore, cfg.threads > 1))
+        for name, res in self.runner.many("complete", flags, jobs).items():
+            if isinstance(res, tuple):
+                smalls[name], dense = res
+                if dense is not None:
+                    depths[name] = dense
+                    self._dense[name] = (key, dense)
+            else:
+                smalls[name] = res
+        for name in list(self._dense):
+            if name not in products.sparse:
+                del self._dense[name]
+        return depths, smalls
+
+    def _occluder(self, images, depths, products: ScanProducts, flags, counts):
+        """(camera A's frame with its occluder refilled from B, A's occluder mask); A's frame as is without one."""
+        rig, a, b = self.rig, self.camera_a, self.camera_b
+        augmented, mask_a = images.get(a), products.mask_a
+        if augmented is None or mask_a is None:
+            return augmented, None
+        if a in depths:
+            have_b = b is not None and b in images and b in depths
+            res = self.runner.one(
+                "occluder",
+                flags,
+                remove_occluder,
+                augmented,
+                rig.camera(a),
+                depths[a],
+                mask_a,
+                images[b] if have_b else None,
+                rig.camera(b) if have_b else None,
+                depths[b] if have_b else None,
+                products.masks_small.get(b) if have_b else None,
+                self.scan_context.occluder,
+                self._refill,
+            )
+            if res is not None:
+                augmented = res.image
+                counts["occluder_pixels"] = res.n_refilled + res.n_unseen
+                counts["occluder_refilled"] = res.n_refilled
+                counts["occluder_unseen"] = res.n_unseen
+            if not have_b:
+                flags.append("occluder_no_helper_camera")
         return augmented, mask_a
 
-    def _novel_sources(self, images, smalls, augmented, mask_a) -> dict[str, np.ndarray]:
-        """Each camera's frame at depth resolution; camera A's with its occluder refilled."""
+    def _novel(
+        self, images, smalls, depths, augmented, mask_a, products: ScanProducts, flags, counts
+    ) -> dict:
+        """The novel views (side by side in the runner's threads), splatted from each camera's frame at depth
+        resolution (camera A's with its occluder refilled); the other cameras' occluder pixels are not splatted."""
+        cfg = self.config
         srcs = {n: smalls.get(n, im) for n, im in images.items()}
         if augmented is not None and mask_a is not None:
-            dcam = self._depth_cams[self.camera_a]
-            srcs[self.camera_a] = resize_to(augmented, dcam.height, dcam.width)
-        return srcs
+            srcs[self.camera_a] = self.scan_context.small(self.camera_a, augmented)
+        skip = {n: m for n, m in products.masks_small.items() if n != self.camera_a}
+        if self.backend == "gpu":
+            jobs = {
+                vname: (gpu_render, (self.rig, srcs, depths, vcam, cfg.render, skip))
+                for vname, vcam in self.novel_cameras.items()
+            }
+        else:  # between scans only the colours change: each view keeps its splats' geometry
+            jobs = {
+                vname: (
+                    render,
+                    (self.rig, srcs, depths, vcam, cfg.render, skip, self._splats.setdefault(vname, {})),
+                )
+                for vname, vcam in self.novel_cameras.items()
+            }
+        novel = {}
+        for vname, rr in self.runner.many("novel", flags, jobs).items():
+            novel[vname] = rr.image
+            counts[f"novel_{vname}_holes"] = rr.n_holes
+        return novel
 
     def process(self, frames: Mapping[str, Frame | None], scan: Scan | None = None) -> ViewResult:
         """One output frame from the latest frame of each camera and the newest scan (``None``: reuse the last)."""
@@ -748,135 +447,33 @@ class ViewPipeline:
             except Exception as exc:  # a rig it cannot use: go on with the old one, say so
                 self.errors["rig"] = self.errors.get("rig", 0) + 1
                 flags.append(f"rig_failed: {type(exc).__name__}: {exc}")
-        rig, cfg, en = self.rig, self.config, self.enabled
-
-        # frames: keep those of the rig's cameras with the right shape
-        images: dict[str, np.ndarray] = {}
-        frame_times: dict[str, int] = {}
-        frame_ns = None
-        for name, spec in rig.cameras.items():
-            fr = frames.get(name) if frames is not None else None
-            if fr is None:
-                flags.append(f"missing_frame: {name}")
-                continue
-            if isinstance(fr, Frame) and fr.rig is not None and fr.rig is not rig:
-                flags.append(
-                    f"other_rig_frame: {name} was captured with rig {fr.rig.name!r}, not {rig.name!r}"
-                )
-                continue
-            img = fr.image if isinstance(fr, Frame) else np.asarray(fr)
-            if img.shape != (spec.model.height, spec.model.width, 3) or img.dtype != np.uint8:
-                flags.append(
-                    f"bad_frame: {name} is {img.shape} {img.dtype}, expected "
-                    f"({spec.model.height}, {spec.model.width}, 3) uint8"
-                )
-                continue
-            images[name] = img
-            if isinstance(fr, Frame):
-                frame_ns = fr.capture_ns if frame_ns is None else max(frame_ns, fr.capture_ns)
-                frame_times[name] = fr.capture_ns
-
-        # 1. temporal filter (only when a new scan arrives)
-        t0 = time.perf_counter()
-        moving = False
-        if scan is not None and self.ego is not None:
-            moving = self._ego_scan(scan, flags)
-        if scan is not None:
-            if en["filter"] and moving:  # the filter assumes a standing rig: a scan taken on the move passes
-                self.filter.reset()
-                self._scan = scan
-                self._scan_counts = {"filter_bypassed_moving": 1}
-            elif en["filter"]:
-                fs = self._stage("filter", flags, self.filter.update, scan)
-                if fs is not None:
-                    self._scan = fs.scan
-                    self._scan_counts = {
-                        "scan_invalid": fs.n_invalid,
-                        "scan_unindexed": fs.n_unindexed,
-                        "filter_resets": fs.n_reset,
-                        "filter_filled": fs.n_filled,
-                    }
-                else:
-                    self._scan = scan
-            else:
-                self._scan = scan
-                self._scan_counts = {}
-        stage_ms["filter"] = _ms(t0)
+        images, frame_times = self._frames(frames, flags)
+        frame_ns = max(frame_times.values()) if frame_times else None
+        with timed(stage_ms, "filter"):  # 1. the temporal filter, when a new scan arrives
+            self._filter_scan(scan, flags)
         counts.update(self._scan_counts)
         cur = self._scan
-        if cur is not None and frame_ns is not None and frame_ns - cur.capture_ns > cfg.max_scan_age_ms * 1e6:
+        if (
+            cur is not None
+            and frame_ns is not None
+            and frame_ns - cur.capture_ns > self.config.max_scan_age_ms * 1e6
+        ):
             flags.append(f"stale_scan: {(frame_ns - cur.capture_ns) / 1e6:.0f} ms old")
-        # 2-3. projection, pierce-through removal, ground seeds, occluder masks: once per scan
+        # 2-3. the scan's products (projection, pierce-through, ground seeds, occluder masks): once per scan
         self._fresh_smalls = {}
-        work = self._scan_work(cur, stage_ms, images, frame_times)
-        counts.update(work["counts"])
-        flags.extend(work["flags"])
-        masks_small: dict[str, np.ndarray] = work["masks_small"]
-
-        # 4. per camera: complete the (cached) sparse depth, guided by this frame's image, once per scan unless
-        # depth_per_frame (cameras in parallel threads: the numba kernels and OpenCV release the GIL)
-        depths: dict[str, np.ndarray] = {}
-        smalls: dict[str, np.ndarray] = {}  # frames at depth resolution, shared with the novel views
-        t0 = time.perf_counter()
-        jobs = {}
-        key = self._work_key
-        for name, img in images.items():
-            sparse = work["sparse"].get(name)
-            if sparse is None:
-                continue
-            kept = self._dense.get(name)
-            if not cfg.depth_per_frame and kept is not None and kept[0] == key:
-                depths[name] = kept[1]
-                if name in self._fresh_smalls:  # completed by the scan work just now
-                    smalls[name] = self._fresh_smalls[name]
-                elif not (name == self.camera_a and work["mask_a"] is not None):
-                    # (camera A's novel-view source is its refilled frame, resized after the occluder stage)
-                    jobs[name] = (self._small, (name, img))
-                continue
-            ignore = masks_small.get(name) if name == self.camera_a else None
-            jobs[name] = (self._complete_one, (name, img, sparse, ignore, cfg.threads > 1))
-        for name, res in self._stage_many("complete", flags, jobs).items():
-            if isinstance(res, tuple):
-                smalls[name], dense = res
-                if dense is not None:
-                    depths[name] = dense
-                    self._dense[name] = (key, dense)
-            else:
-                smalls[name] = res
-        for name in list(self._dense):
-            if name not in work["sparse"]:
-                del self._dense[name]
-        stage_ms["complete"] += _ms(t0)
-
-        # 5. occluder removal in camera A
-        t0 = time.perf_counter()
-        augmented, mask_a = self._occluder(images, depths, work, flags, counts)
-        stage_ms["occluder"] += _ms(t0)
-        # 6. novel views (in parallel threads when threads > 1)
+        products = self._products(cur, stage_ms, images, frame_times)
+        counts.update(products.counts)
+        flags.extend(products.flags)
+        with timed(stage_ms, "complete"):  # 4. the dense depths: the scan's, or completed for this frame
+            depths, smalls = self._depths(images, products, flags)
+        with timed(stage_ms, "occluder"):  # 5. occluder removal in camera A
+            augmented, mask_a = self._occluder(images, depths, products, flags, counts)
         novel = {}
-        t0 = time.perf_counter()
-        if en["novel"] and depths:
-            srcs = self._novel_sources(images, smalls, augmented, mask_a)
-            skip = {n: m for n, m in masks_small.items() if n != self.camera_a}
-            if self.backend == "gpu":
-                jobs = {
-                    vname: (gpu_render, (rig, srcs, depths, vcam, cfg.render, skip))
-                    for vname, vcam in self.novel_cameras.items()
-                }
-            else:  # between scans only the colours change: each view keeps its splats' geometry
-                jobs = {
-                    vname: (
-                        render,
-                        (rig, srcs, depths, vcam, cfg.render, skip, self._splats.setdefault(vname, {})),
-                    )
-                    for vname, vcam in self.novel_cameras.items()
-                }
-            for vname, rr in self._stage_many("novel", flags, jobs).items():
-                novel[vname] = rr.image
-                counts[f"novel_{vname}_holes"] = rr.n_holes
-        stage_ms["novel"] = _ms(t0)
+        with timed(stage_ms, "novel"):  # 6. novel views
+            if self.enabled["novel"] and depths:
+                novel = self._novel(images, smalls, depths, augmented, mask_a, products, flags, counts)
         stage_ms["depth"] = sum(stage_ms[k] for k in ("filter", "project", "pierce", "ground", "complete"))
-        stage_ms["total"] = _ms(t_total)
+        stage_ms["total"] = elapsed_ms(t_total)
         self.frames_processed += 1
         return ViewResult(
             augmented=augmented,
