@@ -52,9 +52,7 @@ class LidarOverlayProducer:
             self._scan = scan
         scan = self._scan  # each scan is given once (None: the last one again)
         if scan is not None and self.augmentations["lidar_points"]:
-            uv, depth = scan_pixels(
-                scan.points, rig.camera(self.camera), rig.lidars[self.lidar].rig_from_lidar
-            )
+            uv, depth = scan_pixels(scan.points, rig.camera(self.camera), rig.lidars[self.lidar].rig_from_lidar)
             image = draw_points(image, uv, depth, radius_px=2)
         return {"lidar_view": image}, {"lidar_overlay_ms": (time.perf_counter() - t0) * 1e3}
 

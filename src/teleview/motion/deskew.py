@@ -51,9 +51,7 @@ def points_at_time(
     if pts.shape[0] == 0:
         return pts.copy()
     steps = np.diff(times)
-    if np.all(
-        steps >= 0
-    ):  # a sweep's points in time order (the usual case): runs of equal times, in one pass
+    if np.all(steps >= 0):  # a sweep's points in time order (the usual case): runs of equal times, in one pass
         starts = np.concatenate(([0], np.flatnonzero(steps) + 1))
         uniq = times[starts]
         inv = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(times))))
