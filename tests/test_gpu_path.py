@@ -23,11 +23,10 @@ from test_views import seen_by_some_camera, two_camera_scene  # the CPU test's s
 
 from teleview.depth import CompletionConfig, complete
 from teleview.depth import gpu as dgpu
-from teleview.geometry import CameraModel, as_transform
+from teleview.geometry import CameraModel, as_transform, resize_to
 from teleview.rig import CameraSpec, Rig
 from teleview.views import RenderConfig, fill_holes, render
 from teleview.views import gpu as vgpu
-from teleview.geometry import resize_to
 
 # Middlebury motorcycle at a quarter of full size (skimage.data.stereo_motorcycle docstring)
 MB_F_PX, MB_BASELINE_M, MB_DOFFS_PX, MB_CX, MB_CY = 994.978, 0.193001, 31.086, 311.193, 254.877

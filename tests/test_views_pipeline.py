@@ -229,10 +229,11 @@ def test_gpu_backend_routes_completion_and_views_through_the_gpu_path(drift, pip
     with NumPy here (their own module finds no CUDA), so the serial CPU pipeline is the oracle: depths to float32
     rounding (numba's fastmath reorders a few float32 operations), views within 2 grey levels nearly everywhere."""
     import teleview.depth.gpu as dgpu
+    import teleview.views.frame_stages as fs
     import teleview.views.pipeline as vp
 
     calls = {"complete": 0, "render": 0}
-    real_complete, real_render = dgpu.complete, vp.gpu_render
+    real_complete, real_render = dgpu.complete, fs.gpu_render
 
     def counted(name, fn):
         def wrapper(*args, **kwargs):
@@ -243,7 +244,7 @@ def test_gpu_backend_routes_completion_and_views_through_the_gpu_path(drift, pip
 
     monkeypatch.setattr(vp, "resolve_backend", lambda backend: "gpu")  # the device check, forced
     monkeypatch.setattr(dgpu, "complete", counted("complete", real_complete))
-    monkeypatch.setattr(vp, "gpu_render", counted("render", real_render))
+    monkeypatch.setattr(fs, "gpu_render", counted("render", real_render))
     on_gpu = ViewPipeline(drift.rig, PipelineConfig(backend="gpu", threads=2), warm_up=False)
     assert on_gpu.backend == "gpu"
     pipe.reset()

@@ -19,10 +19,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from teleview.geometry import CameraModel, normalised_grid, resize_to
+from teleview.geometry import CameraModel, invert, normalised_grid, resize_to, transform_points
 from teleview.motion import points_at_time
 from teleview.rig import Rig
-from teleview.sensors import Scan
+from teleview.sensors import Frame, Scan
 
 from .completion import CompletionConfig, complete
 from .ground import GroundPlane, fit_ground_plane, seed_ground
@@ -31,7 +31,7 @@ from .pierce import PierceConfig, remove_behind_boxes, remove_pierce_through, wi
 from .projection import project_scan
 from .stages import StageRunner, timed
 
-__all__ = ["ScanContext", "ScanProducts", "scan_products", "products_key"]
+__all__ = ["ScanContext", "ScanProducts", "scan_products", "products_key", "frame_depths", "warm_up_inputs"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -369,3 +369,75 @@ def scan_products(
         completed=completed,
         stage_ms=stage_ms,
     )
+
+
+def frame_depths(
+    ctx: ScanContext,
+    runner: StageRunner,
+    products: ScanProducts,
+    images: Mapping[str, np.ndarray],
+    kept: dict[str, tuple[tuple, np.ndarray]],
+    fresh: Mapping[str, np.ndarray],
+    per_frame: bool,
+    flags: list[str],
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(camera -> dense depth, camera -> frame at depth resolution) for this frame's ``images``: the depth kept
+    for the products (``kept``: camera -> (products' key, dense), updated here), else (``per_frame``, or a camera
+    the products were not completed for) completed now, guided by this frame. ``fresh``: frames at depth
+    resolution the products' completion made just now. Camera A's frame at depth resolution is left to the
+    caller when it has an occluder (its source for the novel views is its refilled frame)."""
+    key = products.key
+    depths: dict[str, np.ndarray] = {}
+    smalls: dict[str, np.ndarray] = {}
+    jobs = {}
+    for name, img in images.items():
+        sparse = products.sparse.get(name)
+        if sparse is None:
+            continue
+        have = kept.get(name)
+        if not per_frame and have is not None and have[0] == key:
+            depths[name] = have[1]
+            if name in fresh:
+                smalls[name] = fresh[name]
+            elif not (name == ctx.camera_a and products.mask_a is not None):
+                jobs[name] = (ctx.small, (name, img))
+            continue
+        ignore = products.masks_small.get(name) if name == ctx.camera_a else None
+        jobs[name] = (ctx.complete, (name, img, sparse, ignore, runner.threads > 1))
+    for name, res in runner.many("complete", flags, jobs).items():
+        if isinstance(res, tuple):
+            smalls[name], dense = res
+            if dense is not None:
+                depths[name] = dense
+                kept[name] = (key, dense)
+        else:
+            smalls[name] = res
+    for name in list(kept):
+        if name not in products.sparse:
+            del kept[name]
+    return depths, smalls
+
+
+def warm_up_inputs(rig: Rig, lidar, beams: int, columns: int) -> tuple[dict[str, Frame], list[Scan]]:
+    """Synthetic frames of each camera's size and two scans of ``beams`` x ``columns`` rays (a sphere of 8 m,
+    with some points on each occluder box), to run every stage once before a stream starts (numba compiles or
+    loads its kernels on the first call)."""
+    bb, cc = np.mgrid[0:beams, 0:columns]
+    az = np.pi - 2 * np.pi * (cc + 0.5) / columns
+    lo, hi = lidar.vertical_fov_deg or (-16.0, 16.0)
+    el = np.radians(np.linspace(hi, lo, beams))[:, None] * np.ones((1, columns))
+    dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
+    pts = dirs * 8.0
+    lidar_from_rig = invert(lidar.rig_from_lidar)
+    for i, box in enumerate(rig.occluders.values()):
+        g = np.linspace(-0.4, 0.4, 8)
+        local = np.stack(np.meshgrid(g, g, g), -1).reshape(-1, 3) * np.asarray(box.size_m)
+        on_box = transform_points(lidar_from_rig @ box.rig_from_box, local)
+        pts[i * on_box.shape[0] : (i + 1) * on_box.shape[0]] = on_box
+    pts = pts.astype(np.float32)
+    frames = {
+        n: Frame(np.full((s.model.height, s.model.width, 3), 100, np.uint8), n, 0, 0)
+        for n, s in rig.cameras.items()
+    }
+    scans = [Scan(pts, lidar.name, k, k, beam=bb.ravel(), column=cc.ravel()) for k in range(2)]
+    return frames, scans

@@ -8,10 +8,13 @@ import numpy as np
 
 from teleview.depth import CompletionConfig, PierceConfig, TemporalFilterConfig
 from teleview.depth.occluders import OccluderConfig
+from teleview.depth.scan_products import ScanContext
+from teleview.rig import Rig
+from teleview.sensors import Frame
 
 from .novel import RenderConfig
 
-__all__ = ["STAGES", "Flag", "PipelineConfig", "ViewResult"]
+__all__ = ["STAGES", "Flag", "PipelineConfig", "ViewResult", "frame_images", "scan_context"]
 
 STAGES = ("filter", "project", "pierce", "ground", "complete", "occluder", "novel")
 
@@ -84,3 +87,59 @@ class ViewResult:
     flags: list[str]
     scan_seq: int | None
     frame_ns: int | None
+
+
+def frame_images(rig: Rig, frames, flags: list[str]) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """The images of ``rig``'s cameras in ``frames`` (Frame or array per camera name) that have the right shape,
+    and their capture times (ns); each one left out is flagged (``missing_frame``, ``other_rig_frame``,
+    ``bad_frame``)."""
+    images: dict[str, np.ndarray] = {}
+    frame_times: dict[str, int] = {}
+    for name, spec in rig.cameras.items():
+        fr = frames.get(name) if frames is not None else None
+        if fr is None:
+            flags.append(f"missing_frame: {name}")
+            continue
+        if isinstance(fr, Frame) and fr.rig is not None and fr.rig is not rig:
+            flags.append(f"other_rig_frame: {name} was captured with rig {fr.rig.name!r}, not {rig.name!r}")
+            continue
+        img = fr.image if isinstance(fr, Frame) else np.asarray(fr)
+        if img.shape != (spec.model.height, spec.model.width, 3) or img.dtype != np.uint8:
+            flags.append(
+                f"bad_frame: {name} is {img.shape} {img.dtype}, expected "
+                f"({spec.model.height}, {spec.model.width}, 3) uint8"
+            )
+            continue
+        images[name] = img
+        if isinstance(fr, Frame):
+            frame_times[name] = fr.capture_ns
+    return images, frame_times
+
+
+def scan_context(rig: Rig, config: PipelineConfig, backend: str) -> tuple[ScanContext, str | None]:
+    """(the per-scan work's context for ``rig`` under ``config``, camera B or None): camera A and B are the
+    configured ones, else the rig's first and second camera; the lidar the configured one, else the first.
+    Raises ValueError for a rig without a camera or a lidar, KeyError for a camera or lidar it does not have."""
+    if not rig.cameras:
+        raise ValueError(f"ViewPipeline: rig {rig.name!r} has no camera")
+    if not rig.lidars:
+        raise ValueError(f"ViewPipeline: rig {rig.name!r} has no lidar")
+    names = list(rig.cameras)
+    camera_a = config.augmented_camera or names[0]
+    camera_b = config.helper_camera or (names[1] if len(names) > 1 else None)
+    for n in (camera_a, camera_b):
+        if n is not None:
+            rig.camera(n)  # raises KeyError naming the rig's cameras
+    lidar = rig.lidar(config.lidar or next(iter(rig.lidars)))
+    ctx = ScanContext.for_rig(
+        rig,
+        camera_a,
+        lidar,
+        config.depth_scale,
+        config.pierce,
+        config.occluder,
+        config.completion,
+        config.completion_config,
+        backend,
+    )
+    return ctx, camera_b
