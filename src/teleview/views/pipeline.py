@@ -236,59 +236,28 @@ class ViewPipeline:
                 self._scan_counts = got.counts
         counts.update(self._scan_counts)
         cur = self._scan
-        if (
-            cur is not None
-            and frame_ns is not None
-            and frame_ns - cur.capture_ns > self.config.max_scan_age_ms * 1e6
-        ):
-            flags.append(f"stale_scan: {(frame_ns - cur.capture_ns) / 1e6:.0f} ms old")
+        age_ms = None if cur is None or frame_ns is None else (frame_ns - cur.capture_ns) / 1e6
+        if age_ms is not None and age_ms > self.config.max_scan_age_ms:
+            flags.append(f"stale_scan: {age_ms:.0f} ms old")
         # 2-3. the scan's products (projection, pierce-through, ground seeds, occluder masks): once per scan
         self._fresh_smalls = {}
         products = self._products(cur, stage_ms, images, frame_times)
         counts.update(products.counts)
         flags.extend(products.flags)
+        run, ctx, fc = self.runner, self.scan_context, (flags, counts)
         with timed(stage_ms, "complete"):  # 4. the dense depths: the scan's, or completed for this frame
-            depths, smalls = frame_depths(
-                self.scan_context,
-                self.runner,
-                products,
-                images,
-                self._dense,
-                self._fresh_smalls,
-                self.config.depth_per_frame,
-                flags,
-            )
+            kept, fresh, per_frame = self._dense, self._fresh_smalls, self.config.depth_per_frame
+            depths, smalls = frame_depths(ctx, run, products, images, kept, fresh, per_frame, flags)
         with timed(stage_ms, "occluder"):  # 5. occluder removal in camera A
             augmented, mask_a = augment_camera_a(
-                self.runner,
-                flags,
-                counts,
-                self.scan_context,
-                self.camera_b,
-                images,
-                depths,
-                products,
-                self._refill,
+                run, *fc, ctx, self.camera_b, images, depths, products, self._refill
             )
         novel = {}
         with timed(stage_ms, "novel"):  # 6. novel views
             if self.enabled["novel"] and depths:
-                novel = novel_views(
-                    self.runner,
-                    flags,
-                    counts,
-                    self.scan_context,
-                    self.novel_cameras,
-                    self.config.render,
-                    self.backend,
-                    self._splats,
-                    images,
-                    smalls,
-                    depths,
-                    augmented,
-                    mask_a,
-                    products,
-                )
+                views = (self.novel_cameras, self.config.render, self.backend, self._splats)
+                inputs = (images, smalls, depths, augmented, mask_a, products)
+                novel = novel_views(run, *fc, ctx, *views, *inputs)
         stage_ms["depth"] = sum(stage_ms[k] for k in ("filter", "project", "pierce", "ground", "complete"))
         stage_ms["total"] = elapsed_ms(t_total)
         self.frames_processed += 1
