@@ -22,6 +22,8 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from teleview.errors import UserError
+
 __all__ = [
     "FileError",
     "OutputError",
@@ -34,11 +36,11 @@ __all__ = [
 ]
 
 
-class FileError(ValueError):
+class FileError(UserError, ValueError):
     """An input file cannot be read as what it should be (missing, a folder, not UTF-8 text); names the file."""
 
 
-class OutputError(ValueError):
+class OutputError(UserError, ValueError):
     """An output cannot be written where it was asked for (it is an input, it exists, its folder cannot be made)."""
 
 

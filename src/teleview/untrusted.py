@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 
+from teleview.errors import UserError
+
 __all__ = ["UntrustedInputError", "loads_bounded", "shown", "MAX_DEPTH", "MAX_NUMBER_CHARS"]
 
 #: deepest nesting of objects and arrays a message may have (a control message needs 3)
@@ -25,7 +27,7 @@ def shown(value, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-class UntrustedInputError(ValueError):
+class UntrustedInputError(UserError, ValueError):
     """A message from outside broke a limit or is not JSON; the text says which and what is allowed."""
 
 

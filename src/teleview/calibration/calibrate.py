@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.geometry import CameraModel, invert
 from teleview.rig import CameraSpec, Rig
 
@@ -40,7 +41,7 @@ MIN_CORNERS = 6
 MIN_TILT_SPREAD_DEG = 3.0
 
 
-class CalibrationError(ValueError):
+class CalibrationError(UserError, ValueError):
     """The input cannot give a calibration (too few views, mismatched sizes, a degenerate set); the message says why."""
 
 

@@ -21,13 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
+from teleview.errors import UserError
+
 __all__ = ["Board", "BoardError", "load_board", "board_from_dict"]
 
 CHESSBOARD = "chessboard"
 CHARUCO = "charuco"
 
 
-class BoardError(ValueError):
+class BoardError(UserError, ValueError):
     """A board description is missing, malformed or does not describe a board (the message names the file and field)."""
 
 

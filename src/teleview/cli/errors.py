@@ -2,9 +2,9 @@
 
 A user error (a bad file, field, option or spec; an output that may not be written) is one line on stderr,
 ``error: ...``, and exit code 2, with no traceback. Anything else is a bug in teleview: its traceback and exit
-code 1. Commands call :func:`fail` for what they check themselves; the library's user-error classes
-(:data:`USER_ERRORS`) are caught once, where the app runs (:class:`CliGroup`), so a command never needs its own
-``except`` to turn a library error into a message. Usage errors (an unknown option, a value out of an option's
+code 1. Commands call :func:`fail` for what they check themselves; the library's errors derive from
+:class:`teleview.errors.UserError` and are caught once, where the app runs (:class:`CliGroup`), so a command never
+needs its own ``except`` to turn a library error into a message. Usage errors (an unknown option, a value out of an option's
 range) are one line too.
 """
 
@@ -20,10 +20,11 @@ import typer
 from typer._click import exceptions as click_errors  # typer carries its own copy of click and its errors
 from typer.core import TyperGroup
 
+from teleview.errors import UserError
+
 __all__ = [
     "CliGroup",
     "FORCE_HELP",
-    "USER_ERRORS",
     "fail",
     "is_user_error",
     "one_line",
@@ -35,51 +36,14 @@ __all__ = [
 #: the help of every command's --force (outputs are never replaced without it; see teleview.files)
 FORCE_HELP = "Replace existing output files (an input is never written over)."
 
-#: The library's user-error classes, as (module, class). Looked up only in modules already imported: an
-#: exception of a class whose module was never imported cannot have been raised, so this costs no import.
-USER_ERRORS: tuple[tuple[str, str], ...] = (
-    ("teleview.files", "FileError"),
-    ("teleview.files", "OutputError"),
-    ("teleview.untrusted", "UntrustedInputError"),
-    ("teleview.rig.model", "RigError"),
-    ("teleview.sensors.types", "SensorDataError"),
-    ("teleview.sensors.mcap_io", "McapError"),
-    ("teleview.sensors.ros2_bag", "Ros2BagError"),
-    ("teleview.sim.config", "SimConfigError"),
-    ("teleview.sources", "SourceSpecError"),
-    ("teleview.sources.rerun_log", "RerunViewerError"),
-    ("teleview.transport.topology", "TopologyError"),
-    ("teleview.transport.metadata", "MetadataError"),
-    ("teleview.transport.gst_source", "GstSourceError"),
-    ("teleview.calibration.calibrate", "CalibrationError"),
-    ("teleview.calibration.targets", "BoardError"),
-    ("teleview.sync.timestamps", "TimestampError"),
-    ("teleview.qoe.data", "QoEDataError"),
-    ("teleview.qoe.plan", "StudyError"),
-    ("teleview.immersive.session", "SessionError"),
-    ("teleview.console.immersive_app", "PlanMismatch"),
-    ("teleview.console.server", "ListenError"),
-    ("teleview.sources.transported", "SiteError"),
-)
-
 #: Operating-system errors a user causes (a missing input, no permission, a full disk): one line, exit 2.
 _USER_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError)
 _USER_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.ENAMETOOLONG, errno.ELOOP}
 
 
-def _user_error_types() -> tuple[type[BaseException], ...]:
-    found: list[type[BaseException]] = list(_USER_OS_ERRORS)
-    for module_name, class_name in USER_ERRORS:
-        module = sys.modules.get(module_name)
-        cls = getattr(module, class_name, None) if module is not None else None
-        if isinstance(cls, type) and issubclass(cls, BaseException):
-            found.append(cls)
-    return tuple(found)
-
-
 def is_user_error(exc: BaseException) -> bool:
     """True when ``exc`` is the user's to fix (one line, exit 2), False when it is a bug (traceback, exit 1)."""
-    if isinstance(exc, _user_error_types()):
+    if isinstance(exc, (UserError, *_USER_OS_ERRORS)):
         return True
     return type(exc) is OSError and exc.errno in _USER_ERRNOS
 

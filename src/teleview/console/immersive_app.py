@@ -25,6 +25,7 @@ from pathlib import Path
 
 from aiohttp import web
 
+from teleview.errors import UserError
 from teleview.immersive.control import CONTROL_TYPES, TaskControlError, parse_task_control
 from teleview.immersive.live import LiveStereo, StereoPairError, StereoPairSource, stereo_pair
 from teleview.immersive.remote import RemoteTask, TaskSource
@@ -293,7 +294,7 @@ def serve_immersive(server: ImmersiveServer, duration_s: float = 0.0, on_url=pri
     return run_server(server, duration_s=duration_s, on_url=on_url)
 
 
-class PlanMismatch(ValueError):
+class PlanMismatch(UserError, ValueError):
     """A plan that does not fit its study (or the remote task); the text lists every reason."""
 
 

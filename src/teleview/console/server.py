@@ -26,6 +26,7 @@ from pathlib import Path
 from aiohttp import WSMsgType, web
 from aiohttp.http_exceptions import HttpProcessingError
 
+from teleview.errors import UserError
 from teleview.transport.h264_encoder import EncodedChunk
 
 from .engine import ConsoleEngine
@@ -68,7 +69,7 @@ TIER_PROBATION_S = 30.0
 __all__ = ["ConsoleServer", "ListenError", "check_can_listen"]
 
 
-class ListenError(ValueError):
+class ListenError(UserError, ValueError):
     """The server cannot listen where it was asked to (the port in use, an address this machine does not have)."""
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.geometry import CameraModel, invert, transform_points
 from teleview.rig import CameraSpec, Rig
 from teleview.sensors import Frame, Sample, Scan, Source
@@ -61,7 +62,7 @@ OCCLUDER_MARGIN_M = 0.15
 MAX_AXIS_ANGLE_DEG = 10.0
 
 
-class StereoPairError(ValueError):
+class StereoPairError(UserError, ValueError):
     """The rig has no stereo pair (or not the one named); the text says what it has."""
 
 

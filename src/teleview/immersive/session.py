@@ -16,6 +16,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from teleview.errors import UserError
+
 from .control import AUGMENTATIONS, VIEWPOINTS
 from .task import AttemptMetrics
 
@@ -34,7 +36,7 @@ IMPLICIT_MEASURES = ("targets_reached", "time_to_target_s", "time_near_target_s"
 TASK_FACTORS = ("viewpoint", "augmentation")
 
 
-class SessionError(ValueError):
+class SessionError(UserError, ValueError):
     """A session step or answer that does not fit the session; the text says what was expected."""
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.geometry import invert
 from teleview.sensors import Scan
 
@@ -27,7 +28,7 @@ ODOMETRY_SOURCE = "lidar odometry (kiss-icp)"
 ODOMETRY_DRIFT = 0.012
 
 
-class OdometryError(RuntimeError):
+class OdometryError(UserError, RuntimeError):
     """Lidar odometry cannot run (the library is missing) or was given a scan it cannot use."""
 
 

@@ -12,12 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.geometry import invert
 
 __all__ = ["Trajectory", "TrajectoryError", "se3_exp", "se3_log"]
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(UserError, ValueError):
     """Poses or times that cannot form a trajectory (the message says which sample and why)."""
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from teleview.errors import UserError
 from teleview.qoe.plan import Study
 from teleview.qoe.questionnaires import SSQ_KEYS, SSQ_MEASURE_PREFIX
 
@@ -52,7 +53,7 @@ class DataIssue:
 
 
 @dataclass
-class QoEDataError(ValueError):
+class QoEDataError(UserError, ValueError):
     source: str
     issues: list[DataIssue] = field(default_factory=list)
 

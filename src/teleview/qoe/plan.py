@@ -46,13 +46,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from teleview.errors import UserError
 from teleview.qoe.questionnaires import PRESET_SCALES, Scale
 
 ORDER_SCHEMES = ("random", "latin_square")
 MEASURE_KINDS = ("rating", "task")
 
 
-class StudyError(ValueError):
+class StudyError(UserError, ValueError):
     """A study file that cannot be used; the message names the file and field."""
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.geometry import CameraModel, invert, is_rigid
 
 __all__ = [
@@ -38,7 +39,7 @@ MAX_LIDAR_COLUMNS = 65536
 MAX_RATE_HZ = 10000.0
 
 
-class RigError(ValueError):
+class RigError(UserError, ValueError):
     """A rig description is inconsistent or a file describing one is malformed (the message names where)."""
 
 

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.rig import Rig, RigError
 
 from .source import Pacer, Sample, Source
@@ -91,7 +92,7 @@ _OP_STATISTICS, _OP_METADATA, _OP_METADATA_INDEX, _OP_SUMMARY_OFFSET, _OP_DATA_E
 _MAX_RECORD = 1 << 32  # 4 GiB: anything longer is a corrupt length field
 
 
-class McapError(ValueError):
+class McapError(UserError, ValueError):
     """An MCAP file cannot be read or written as a teleview recording (the message names the file)."""
 
 

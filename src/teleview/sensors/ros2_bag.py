@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.geometry import CameraModel
 from teleview.rig import CameraSpec, LidarSpec, Rig, RigError
 from teleview.rig.model import MAX_LIDAR_BEAMS, MAX_LIDAR_COLUMNS, MAX_RATE_HZ
@@ -58,7 +59,7 @@ _FISHEYE = ("equidistant", "fisheye", "kannala_brandt")
 _PINHOLE = ("plumb_bob", "rational_polynomial", "")
 
 
-class Ros2BagError(ValueError):
+class Ros2BagError(UserError, ValueError):
     """A ROS 2 bag cannot be opened or holds nothing teleview can use (the message names the bag)."""
 
 

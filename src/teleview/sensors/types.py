@@ -6,12 +6,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.rig import Rig
 
 __all__ = ["Frame", "Scan", "StreamInfo", "SensorDataError"]
 
 
-class SensorDataError(ValueError):
+class SensorDataError(UserError, ValueError):
     """A frame or scan does not have the shape, dtype or values its type requires."""
 
 

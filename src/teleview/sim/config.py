@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from teleview.errors import UserError
 from teleview.rig.model import MAX_IMAGE_SIDE_PX, MAX_LIDAR_BEAMS, MAX_LIDAR_COLUMNS, MAX_RATE_HZ
 
 __all__ = [
@@ -30,7 +31,7 @@ MAX_DRIVE_SPEED_M_S = 5.0
 MAX_YAW_RATE_DEG_S = 45.0
 
 
-class SimConfigError(ValueError):
+class SimConfigError(UserError, ValueError):
     """A sim configuration field has a value the simulator cannot use (the message names the field)."""
 
 

@@ -25,6 +25,7 @@ import math
 import time
 from pathlib import Path
 
+from teleview.errors import UserError
 from teleview.rig import Rig
 from teleview.sensors import Source
 
@@ -60,7 +61,7 @@ _SIM_KEYS = {
 }
 
 
-class SourceSpecError(ValueError):
+class SourceSpecError(UserError, ValueError):
     """A source spec string is not one of the accepted forms, or names something that does not exist."""
 
 

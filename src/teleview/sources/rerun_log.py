@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.rig import Rig
 from teleview.sensors import Frame, Sample, Scan, Source
 
@@ -48,7 +49,7 @@ TIMELINE = "capture_time"
 _EPOCH_THRESHOLD_NS = 1_000_000_000 * 1_000_000_000  # 2001-09-09 in Unix ns
 
 
-class RerunViewerError(RuntimeError):
+class RerunViewerError(UserError, RuntimeError):
     """No Rerun viewer can be spawned here (no display or no viewer executable)."""
 
 

@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from teleview.errors import UserError
 from teleview.rig import Rig
 from teleview.sensors import Source
 
@@ -68,7 +69,7 @@ def demo_topology(cameras: list[str], source: str = "sim") -> str:
     return "\n".join(lines)
 
 
-class SiteError(RuntimeError):
+class SiteError(UserError, RuntimeError):
     """The site process did not start or did not answer; the text says what it printed."""
 
 

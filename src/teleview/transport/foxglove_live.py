@@ -41,6 +41,7 @@ import time
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
+from teleview.errors import UserError
 from teleview.sensors.mcap_io import (
     ROOT_FRAME,
     TF_TOPIC,
@@ -71,7 +72,7 @@ TICK_S = 1.0
 _LOG_EVERY = 100
 
 
-class FoxgloveListenError(ValueError):
+class FoxgloveListenError(UserError, ValueError):
     """The Foxglove server cannot listen where it was asked to (the port in use, an address this machine lacks)."""
 
 

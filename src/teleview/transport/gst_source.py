@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from teleview.errors import UserError
 from teleview.geometry import CameraModel
 from teleview.rig import CameraSpec, Rig
 from teleview.sensors import Frame, Source, StreamInfo
@@ -31,7 +32,7 @@ __all__ = ["GstCameraSource", "GstSourceError", "nominal_camera"]
 _SINK_NAME = "teleview_sink"
 
 
-class GstSourceError(RuntimeError):
+class GstSourceError(UserError, RuntimeError):
     """A GStreamer pipeline could not be built, did not start, or failed while running (names the pipeline)."""
 
 

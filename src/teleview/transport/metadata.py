@@ -28,6 +28,7 @@ import queue
 import threading
 from dataclasses import dataclass, field
 
+from teleview.errors import UserError
 from teleview.rig import Rig
 from teleview.sensors import Scan
 
@@ -51,7 +52,7 @@ __all__ = [
 log = logging.getLogger("teleview.transport.metadata")
 
 
-class MetadataError(ValueError):
+class MetadataError(UserError, ValueError):
     """A metadata message is malformed (the message names the key and field)."""
 
 

@@ -56,6 +56,7 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+from teleview.errors import UserError
 from teleview.files import FileError, read_text
 
 from .pattern import pattern_size
@@ -102,7 +103,7 @@ _STREAM_KEYS = {
 _CODEC_KEYS = {f.name for f in fields(Codec)}
 
 
-class TopologyError(ValueError):
+class TopologyError(UserError, ValueError):
     """A topology file is malformed or inconsistent; the message names the file, line and field."""
 
 
