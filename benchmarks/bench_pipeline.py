@@ -103,7 +103,7 @@ def before_after(rev: str, rounds: int, threads: int = 1) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(
-        description="View generation (issue 3): quality against ground truth and per-stage speed at 1280x720.",
+        description="View generation: quality against ground truth and per-stage speed at 1280x720.",
         epilog="Writes benchmarks/results/pipeline.json (or pipeline_quick.json, pipeline_before_after.json).",
     )
     ap.add_argument(

@@ -37,7 +37,6 @@ def render(
     removal, novel views) on SOURCE and write, per frame, the augmented view, the novel views and camera A's depth
     (PNG, depth also as 16-bit millimetres) plus timing.json with per-stage milliseconds. A source whose frames
     carry their own calibration (KITTI object frames) is rendered with each frame's own rig and size."""
-    import statistics
 
     import cv2
     import numpy as np
@@ -47,7 +46,7 @@ def render(
     from teleview.depth.completion import METHODS
     from teleview.files import check_output, write_text
     from teleview.sensors import Frame, Scan
-    from teleview.views import PipelineConfig, ViewPipeline, tune_allocator
+    from teleview.views import PipelineConfig, StageReport, ViewPipeline, tune_allocator
     from teleview.views.overlay import colourise_depth
 
     if completion not in METHODS:
@@ -63,18 +62,14 @@ def render(
     scan: Scan | None = None
     pending: Frame | None = None  # camera A's newest frame, rendered once every sample of its instant is in
     delivered: dict[str, int] = {}
-    stage_ms: dict[str, list[float]] = {}
-    flags: dict[str, int] = {}
+    report = StageReport()
     done = 0
 
     def emit() -> None:
         nonlocal scan, done
         r = pipe.process(latest, scan)
         scan = None
-        for k, v in r.stage_ms.items():
-            stage_ms.setdefault(k, []).append(v)
-        for f in r.flags:
-            flags[f.kind] = flags.get(f.kind, 0) + 1
+        report.add_result(r)
         stem = f"{done:05d}"
         if r.augmented is not None:
             cv2.imwrite(str(out / f"augmented_{stem}.png"), cv2.cvtColor(r.augmented, cv2.COLOR_RGB2BGR))
@@ -110,8 +105,8 @@ def render(
         "source": source,
         "frames": done,
         "completion": completion,
-        "stage_ms_median": {k: statistics.median(v) for k, v in stage_ms.items()},
-        "flags": flags,
+        "stage_ms_median": report.median_ms(),
+        "flags": dict(report.flag_kinds),
     }
     write_text(out / "timing.json", json.dumps(summary, indent=2))
     if done == 0:
@@ -121,7 +116,8 @@ def render(
             f"the views are made for (frames it delivered: {got}); check it with 'teleview info {source}'"
         )
     total = summary["stage_ms_median"]["total"]
-    typer.echo(f"rendered {done} frames to {out} (median {total:.1f} ms per frame; flags {flags or 'none'})")
+    flags = summary["flags"] or "none"
+    typer.echo(f"rendered {done} frames to {out} (median {total:.1f} ms per frame; flags {flags})")
 
 
 @eval_app.command("views")

@@ -24,6 +24,7 @@ import numpy as np
 
 from teleview.sensors import Frame, Scan, Source
 from teleview.transport.h264_encoder import EncodedChunk, H264Encoder
+from teleview.views.report import StageReport
 
 log = logging.getLogger(__name__)
 
@@ -124,9 +125,8 @@ class ConsoleEngine:
             self.stats[name] = StreamStats(name, _even(w), _even(h), "view")
         self.scans = 0
         self.bad_samples = 0
-        self.stage_ms: dict[str, collections.deque] = collections.defaultdict(
-            lambda: collections.deque(maxlen=100)
-        )
+        #: the view producer's stage times over its last 100 frames
+        self.stage_ms = StageReport(window=100)
         self.offset_ns: int | None = None  # wall_ns - rig capture_ns
         self._encoders: dict[str, H264Encoder] = {}
         self._latest: dict[str, Frame] = {}
@@ -312,8 +312,7 @@ class ConsoleEngine:
             capture_ns = max(f.capture_ns for f in frames.values())
             try:
                 images, stage_ms = self.producer.process(frames, scan)
-                for key, ms in stage_ms.items():
-                    self.stage_ms[key].append(ms)
+                self.stage_ms.add(stage_ms)
                 # every view's encoder gets its frame first, so they encode side by side
                 pushed = [
                     name
@@ -447,7 +446,7 @@ class ConsoleEngine:
         """Everything the page's stats panel shows."""
         return {
             "streams": [s.as_dict() for s in self.stats.values()],
-            "stages_ms": {k: round(statistics.median(v), 2) for k, v in self.stage_ms.items() if v},
+            "stages_ms": {k: round(v, 2) for k, v in self.stage_ms.median_ms().items()},
             "scans": self.scans,
             "bad_samples": self.bad_samples,
             "augmentations": dict(self.producer.augmentations),

@@ -21,6 +21,7 @@ from .pipeline import (
     default_novel_cameras,
     tune_allocator,
 )
+from .report import StageReport
 
 __all__ = [
     "RenderConfig",
@@ -34,6 +35,7 @@ __all__ = [
     "points_in_occluders",
     "remove_occluder",
     "STAGES",
+    "StageReport",
     "Flag",
     "PipelineConfig",
     "ViewPipeline",

@@ -28,6 +28,7 @@ from teleview.rig import CameraSpec, Rig
 
 from .novel import render
 from .pipeline import PipelineConfig, ViewPipeline
+from .report import StageReport
 
 __all__ = [
     "completion_middlebury",
@@ -352,24 +353,24 @@ def pipeline_speed(
         t0 = time.perf_counter()
         pipe = ViewPipeline(drift.rig, config)
         warm = time.perf_counter() - t0
-        rows = []
+        every, with_scan, between = StageReport(), StageReport(), StageReport()
         for fr, scan in inputs:
-            rows.append(pipe.process(fr, scan).stage_ms)
+            res = pipe.process(fr, scan)
+            every.add_result(res)
+            # frames that brought a new scan (filter, projection, pierce, ground, completion run) and the others
+            (with_scan if scan is not None else between).add_result(res)
             if progress is not None:
                 progress()
-        keys = list(rows[0])
-        table = {k: np.array([r[k] for r in rows]) for k in keys}
         out[method] = {
             "construct_and_warm_up_s": warm,
-            "first_frame_ms": float(rows[0]["total"]),
-            "median_ms": {k: float(np.median(v)) for k, v in table.items()},
-            "p90_ms": {k: float(np.percentile(v, 90)) for k, v in table.items()},
-            "mean_ms": {k: float(np.mean(v)) for k, v in table.items()},
-            # frames that brought a new scan (filter, projection, pierce, ground, completion run) and the others
+            "first_frame_ms": float(every.times("total")[0]),
+            "median_ms": every.median_ms(),
+            "p90_ms": every.percentile_ms(90),
+            "mean_ms": every.mean_ms(),
             "scan_frames": int(scan_frame.sum()),
-            "scan_frame_median_ms": {k: float(np.median(v[scan_frame])) for k, v in table.items()},
-            "between_scans_median_ms": {k: float(np.median(v[~scan_frame])) for k, v in table.items()},
-            "mean_fps": float(1000.0 / np.mean(table["total"])),
+            "scan_frame_median_ms": with_scan.median_ms(),
+            "between_scans_median_ms": between.median_ms(),
+            "mean_fps": float(1000.0 / every.mean_ms()["total"]),
         }
     if "guided" in out and "ipbasic" in out:
         out["total_ratio_guided_over_ipbasic"] = (
