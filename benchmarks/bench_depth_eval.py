@@ -1,7 +1,7 @@
 """Benchmark of depth completion on real lidar: ``rings`` against IP-Basic (64 beams) and linear interpolation
 (32 beams), with ``guided`` and nearest beside them, all measured in the same run.
 
-Cases (see :mod:`teleview.depth.evaluate`): both KITTI object frames (with their colour image), three scans of the
+Cases (see :mod:`teleview.evaluation.depth`): both KITTI object frames (with their colour image), three scans of the
 KITTI raw lidar sequence (first, middle, last; projected through the raw calibration, no image), a 32-beam version
 of each (every other beam ring kept), the Middlebury motorcycle with lidar-like sampling, and the sim at 1280x720.
 On the lidar, 10 % of the projected points are held out (seed 0). The rings parameters were chosen on
@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import environment, write  # noqa: E402
 
-from teleview.depth.evaluate import evaluate, format_report  # noqa: E402
+from teleview.evaluation.depth import evaluate, format_report  # noqa: E402
 
 METHODS = ("rings", "guided", "ipbasic", "linear", "nearest")
 

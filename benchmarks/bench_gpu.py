@@ -58,11 +58,11 @@ def main(argv=None) -> None:
     from rich.progress import track
 
     from teleview.depth import gpu as dgpu
+    from teleview.evaluation.views import sim_stream
     from teleview.geometry import resize_to
     from teleview.sim import MineDrift, SimConfig
     from teleview.views import PipelineConfig, ViewPipeline, tune_allocator
     from teleview.views import gpu as vgpu
-    from teleview.views.evaluate import sim_stream
 
     on_gpu = dgpu.available()
     xp = dgpu.array_module()

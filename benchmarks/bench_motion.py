@@ -36,7 +36,7 @@ def _obstacles():
 def sim_case(speed_m_s: float, yaw_rate_deg_s: float, frames: int, offset_ms: float) -> dict:
     import numpy as np
 
-    from teleview.depth.motion_eval import sim_reprojection
+    from teleview.evaluation.motion import sim_reprojection
     from teleview.sim import DriveConfig, MineDrift, SimConfig
 
     cfg = SimConfig(

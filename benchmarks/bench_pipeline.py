@@ -61,7 +61,7 @@ def before_after(rev: str, rounds: int, threads: int = 1) -> dict:
     """Speed at ``rev`` and at the working tree, alternated in fresh processes."""
     import numpy as np
 
-    from teleview.views.evaluate import machine_info
+    from teleview.evaluation.views import machine_info
 
     out: dict = {
         "machine": machine_info(),
@@ -129,7 +129,7 @@ def main() -> None:
             print(tag, {k: round(v, 1) for k, v in result["median_of_runs_ms"][tag].items()})
         print(f"wrote {out}")
         return
-    from teleview.views.evaluate import format_table, run_all
+    from teleview.evaluation.views import format_table, run_all
 
     data = REPO.parent / "shared" / "data"
     result = run_all(data if (data / "PROVENANCE.md").exists() else None, quick=args.quick)

@@ -16,7 +16,7 @@ import pytest
 from scipy.interpolate import griddata
 
 from teleview.depth import ALONG_RING, EXTENDED, MEASURED, complete, complete_rings
-from teleview.depth import evaluate as ev
+from teleview.evaluation import depth as ev
 
 
 def _plane_depth(h, w, f=300.0, cx=None, cy=None, normal=(0.0, -1.0, 0.2), offset=2.0):

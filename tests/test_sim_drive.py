@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from teleview.depth.motion_eval import edge_points, sim_reprojection
+from teleview.evaluation.motion import edge_points, sim_reprojection
 from teleview.geometry import as_transform, rotation_z, transform_points
 from teleview.sim import DriveConfig, MineDrift, MoverConfig, SimConfig, SimConfigError
 

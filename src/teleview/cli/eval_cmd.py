@@ -50,7 +50,7 @@ def eval_depth(
     the data folder the real cases are left out."""
     names = tuple(m.strip() for m in methods.split(",") if m.strip())
     from teleview.depth import METHODS
-    from teleview.depth.evaluate import BASELINES
+    from teleview.evaluation.depth import BASELINES
 
     known = METHODS + BASELINES
     unknown = [m for m in names if m not in known]
@@ -67,7 +67,7 @@ def eval_depth(
         )
     from rich.console import Console
 
-    from teleview.depth.evaluate import evaluate, format_report
+    from teleview.evaluation.depth import evaluate, format_report
     from teleview.files import check_output, write_text
 
     check_output(out, force=force)

@@ -136,8 +136,8 @@ def eval_views(
 
     from rich.console import Console
 
+    from teleview.evaluation.views import format_table, run_all
     from teleview.files import check_output, write_text
-    from teleview.views.evaluate import format_table, run_all
 
     check_output(out, force=force)
     if data is not None and not (data / "kitti" / "object" / "calib").is_dir():

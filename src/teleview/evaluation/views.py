@@ -25,10 +25,9 @@ import numpy as np
 from teleview.depth import TemporalFilter, complete, oscillation_amplitude, range_image
 from teleview.geometry import CameraModel, as_transform
 from teleview.rig import CameraSpec, Rig
-
-from .novel import render
-from .pipeline import PipelineConfig, ViewPipeline
-from .report import StageReport
+from teleview.views.novel import render
+from teleview.views.pipeline import PipelineConfig, ViewPipeline
+from teleview.views.report import StageReport
 
 __all__ = [
     "completion_middlebury",
@@ -335,7 +334,7 @@ def pipeline_speed(
 
     drift = MineDrift(SimConfig(seed=0).with_camera_size(width, height))
     inputs = sim_stream(drift, frames)
-    from .allocator import tune_allocator
+    from teleview.views.allocator import tune_allocator
 
     out: dict = {
         "size": [width, height],
@@ -411,7 +410,7 @@ def machine_info() -> dict:
 
 def run_all(data_dir: Path | None = None, quick: bool = False, progress=None) -> dict:
     """Every measurement; ``quick`` uses a smaller sim and fewer frames (for a smoke run)."""
-    from .allocator import tune_allocator
+    from teleview.views.allocator import tune_allocator
 
     out = {"machine": machine_info()}
     out["machine"]["malloc_tuned"] = tune_allocator()

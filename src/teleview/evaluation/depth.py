@@ -25,9 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from teleview.depth.completion import complete
 from teleview.rig.kitti import read_kitti_object_calib, read_kitti_raw_calib
-
-from .completion import complete
 
 __all__ = [
     "DepthCase",
@@ -214,9 +213,8 @@ def sim_case(width: int = 1280, height: int = 720, scan: int = 0) -> DepthCase:
 
     ``extra["held_out"]`` holds a second truth: 10 % of the projected points held out as on the real data.
     """
+    from teleview.depth.projection import project_scan
     from teleview.sim import MineDrift, SimConfig
-
-    from .projection import project_scan
 
     drift = MineDrift(SimConfig(seed=0, movers=(), boom=None).with_camera_size(width, height))
     s = drift.lidar_scan(scan)
