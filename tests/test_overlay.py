@@ -32,3 +32,15 @@ def test_scan_pixels_keeps_points_in_front_and_inside():
     np.testing.assert_allclose(uv, [[31.5, 23.5]])  # straight ahead: the principal point
     np.testing.assert_allclose(depth, [5.0])
     assert np.allclose(invert(rig_from_lidar) @ rig_from_lidar, np.eye(4))
+
+
+def test_value_colours_are_the_depth_tiles_colours():
+    """One colour map: value_colours over [near, far] gives exactly colourise_depth's colours for the same depths
+    (oracle: colourise_depth, itself byte-equal to OpenCV's COLORMAP_JET), and reversed ends reverse it."""
+    from teleview.views.overlay import colourise_depth, value_colours
+
+    depth = np.linspace(0.05, 45.0, 1000, dtype=np.float32)
+    np.testing.assert_array_equal(value_colours(depth, 0.0, 30.0), colourise_depth(depth[None, :], 30.0)[0])
+    a, b = value_colours(np.array([0.0, 30.0]), 30.0, 0.0)
+    np.testing.assert_array_equal(a, colourise_depth(np.array([[30.0]], np.float32))[0, 0])
+    assert (b == value_colours(np.array([0.0]), 0.0, 30.0)[0]).all()

@@ -27,3 +27,4 @@ def test_statistics_are_numpys_of_what_was_added_and_the_window_keeps_the_last()
     assert last.median_ms()["total"] == np.median(totals[-20:])
     assert dict(every.flag_kinds) == {"stale_scan": 12, "missing_frame": 1}
     assert StageReport().median_ms() == {} and StageReport().times("total").size == 0
+

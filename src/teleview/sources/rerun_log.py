@@ -114,15 +114,6 @@ def open_recording(
     return rec, url
 
 
-def _colormap(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """(N,) values to (N, 3) uint8 RGB with OpenCV's TURBO map over [lo, hi]."""
-    import cv2
-
-    scale = 255.0 / max(hi - lo, 1e-9)
-    idx = np.clip((values - lo) * scale, 0, 255).astype(np.uint8).reshape(-1, 1)
-    return cv2.applyColorMap(idx, cv2.COLORMAP_TURBO).reshape(-1, 3)[:, ::-1].copy()
-
-
 @dataclass
 class ViewStats:
     """Samples logged per sensor, and the capture-time span (ns)."""
@@ -234,8 +225,10 @@ class RerunLogger:
                 img = img.compress(jpeg_quality=int(self.jpeg_quality))
             self.rec.log(self.image_path(sample.camera), img)
         elif isinstance(sample, Scan):
+            from teleview.views.overlay import value_colours  # the depth tiles' colours
+
             if self.color_by == "range":
-                values, lo, hi = np.linalg.norm(sample.points, axis=1), 0.0, self.max_range_m
+                values, near, far = np.linalg.norm(sample.points, axis=1), 0.0, self.max_range_m
             else:
                 values = sample.intensity
                 hi = max(
@@ -243,10 +236,10 @@ class RerunLogger:
                     float(np.percentile(values, 99)) if len(values) else 0.0,
                 )
                 self._intensity_hi[sample.lidar] = hi
-                lo = 0.0
+                near, far = hi, 0.0  # strong returns red
             self.rec.log(
                 self.points_path(sample.lidar),
-                rr.Points3D(sample.points, colors=_colormap(values, lo, hi), radii=self.point_radius_m),
+                rr.Points3D(sample.points, colors=value_colours(values, near, far), radii=self.point_radius_m),
             )
         else:
             raise TypeError(f"can only log Frame or Scan, got {type(sample).__name__}")

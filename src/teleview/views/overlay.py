@@ -8,7 +8,7 @@ import numpy as np
 
 from teleview.geometry import CameraModel, transform_points
 
-__all__ = ["scan_pixels", "draw_points", "colourise_depth"]
+__all__ = ["scan_pixels", "draw_points", "colourise_depth", "value_colours"]
 
 
 def scan_pixels(points_in_lidar: np.ndarray, camera: CameraModel, rig_from_lidar: np.ndarray):
@@ -28,6 +28,16 @@ _JET_RGB = (
     .reshape(-1, 3)[:, ::-1]
     .copy()
 )
+
+
+def value_colours(values: np.ndarray, near: float, far: float) -> np.ndarray:
+    """(N,) values to (N, 3) uint8 RGB by the one colour map of depth tiles and drawn points (OpenCV's JET):
+    ``near`` red, ``far`` blue, clipped (level 255 (1 - (value - near) / (far - near))); ``near`` may be the
+    larger (high intensity red)."""
+    v = np.asarray(values, dtype=np.float64)
+    span = far - near if abs(far - near) > 1e-12 else 1e-12
+    level = np.clip(255.0 - (v - near) / span * 255.0, 0.0, 255.0).astype(np.intp)
+    return _JET_RGB[level]
 
 
 @numba.njit(cache=True, nogil=True)
