@@ -234,3 +234,26 @@ def test_without_flow_control_a_throttled_page_falls_ever_further_behind(monkeyp
         for s in ("cam_a", "cam_b"):
             median, slope = trends[s]
             assert median > THROTTLED_MEDIAN_MS and slope > THROTTLED_SLOPE_MS_S, shown
+
+
+# -- the moving machine --------------------------------------------------------------------------------------------
+def test_the_page_says_where_the_ego_motion_comes_from_and_what_it_does():
+    """A driving sim (2 m/s along the drift, inside it for half a minute): the page's health line names the pose
+    stream and says the points are moved; the standing sim's page says nothing about ego-motion (its source has no
+    pose stream)."""
+    from teleview.sim import DriveConfig
+
+    cfg = SimConfig(seed=0, drive=DriveConfig(segments=((0.0, 2.0, 0.0),)))
+    source = SimSource(cfg.with_camera_size(320, 180).with_lidar(columns=256), realtime=True)
+    with RunningConsole(source, producer=make_producer(source.rig, scan_thread=True, poses=source)) as c:
+        with browser_page() as page:
+            _open(page, c)
+            page.wait_for_function(
+                "document.getElementById('health').textContent.includes('ego-motion (sim truth): moving')",
+                timeout=20_000,
+            )
+    with RunningConsole(_sim_source()) as c, browser_page() as page:
+        _open(page, c)
+        time.sleep(1.5)  # a few stats updates
+        health = page.locator("#health").text_content()
+        assert "lidar scans" in health and "ego-motion" not in health, health

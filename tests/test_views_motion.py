@@ -108,3 +108,61 @@ def test_no_pose_for_a_scan_is_flagged_and_the_scan_is_used_as_it_is(driving):
     assert any(f.startswith("ego_motion_unknown") for f in res.flags), res.flags
     assert not any(k.endswith("_motion_compensated") for k in res.counts)
     assert res.depths  # the views go on
+
+
+def test_the_console_moves_points_with_the_sources_pose_stream(driving):
+    """The live console's producer on a driving sim source: the pose stream (the sim's exact poses at 100 Hz) goes
+    to the pipeline that works on the scans, which moves each scan's points to the frames' time (oracle: the exact
+    depth at that time, as above; without the pose stream the same points miss it), and the page is told the
+    ego-motion's source and state. A standing sim has no pose stream and says nothing."""
+    from teleview.console.view_producer import ViewPipelineProducer
+    from teleview.sim import SimSource
+    from teleview.sources import open_source
+
+    src = SimSource(drift=driving)
+    assert src.pose_stream == "sim truth"
+    grid = src.poses_between(0, 35_000_000)
+    np.testing.assert_array_equal(grid.times_ns, [10_000_000, 20_000_000, 30_000_000, 35_000_000])
+    np.testing.assert_array_equal(grid.world_from_rig, driving.world_from_rig(grid.times_ns))
+    cfg = PipelineConfig(depth_scale=1.0, novel_scale=0.25)
+    errors = {}
+    for label, poses in (("with", src), ("without", None)):
+        prod = ViewPipelineProducer(driving.rig, cfg, poses=poses)
+        prod.pipeline.enabled["ground"] = False
+        scan, frames, t = _inputs(driving, 3)
+        prod.process(frames, scan)
+        truth = driving.ground_truth("cam_a", t).depth
+        sparse = prod.pipeline.products.sparse["cam_a"]
+        ok = (sparse > 0) & (truth > 0)
+        errors[label] = float(np.median(np.abs(sparse[ok] - truth[ok]) / truth[ok]))
+        if poses is not None:
+            assert prod.motion == {"source": "sim truth", "state": "moving: points moved to each frame's time"}
+        else:
+            assert prod.motion is None
+    assert errors["with"] < 0.01 and errors["without"] > 3 * errors["with"], errors
+    assert open_source("sim:speed=3,turn=6").cfg.drive.segments == ((0.0, 3.0, 6.0),)
+    assert open_source("sim").pose_stream is None
+    from teleview.sources import SourceSpecError
+
+    with pytest.raises(SourceSpecError, match="turn needs speed"):
+        open_source("sim:turn=6")
+    with pytest.raises(SourceSpecError, match=r"speed_m_s must be in \[0, 5\]"):
+        open_source("sim:speed=9")
+
+
+def test_a_driving_sim_source_ends_before_the_machine_leaves_the_drift():
+    """3 m/s turning 6 deg/s meets the drift's wall after a few seconds: the source ends a sweep before (oracle:
+    the scene's own inside test at the time it names, and just before it), so no sample is rendered from outside."""
+    from teleview.sim import DriveConfig, SimSource
+
+    src = SimSource(SimConfig(drive=DriveConfig(segments=((0.0, 3.0, 6.0),))).with_camera_size(160, 90))
+    leaves = src.drift.leaves_drift_ns()
+    assert 2e9 < leaves < 6e9 and src.drive_ends_ns == leaves - 200_000_000
+    centres = [src.drift.rig.camera(c).centre_in_world for c in src.drift.rig.cameras]
+    before, at = (src.drift.world_from_rig(t) for t in (leaves - 100_000_000, leaves))
+    assert all(src.drift.scene.inside(before[:3, :3] @ c + before[:3, 3]) for c in centres)
+    lidar = src.drift.rig.lidar(next(iter(src.drift.rig.lidars))).rig_from_lidar[:3, 3]
+    assert not all(src.drift.scene.inside(at[:3, :3] @ c + at[:3, 3]) for c in [*centres, lidar])
+    last = max(s.capture_ns for s in src)  # every sample renders (none from outside the drift)
+    assert last < src.drive_ends_ns and src.finished
+    assert SimSource(SimConfig()).drive_ends_ns is None

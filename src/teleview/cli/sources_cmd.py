@@ -82,6 +82,12 @@ def _open(spec: str, rig: Path | None, realtime: bool | None = None, camera: str
         src = open_source(spec, rig=rig, realtime=realtime, camera=camera)
     except (SourceSpecError, McapError, RigError, GstSourceError, ValueError) as exc:
         fail(str(exc))
+    ends = getattr(src, "drive_ends_ns", None)
+    if ends is not None:
+        typer.echo(
+            f"{spec}: the machine reaches the drift's end or a wall after {ends / 1e9:.1f} s; the source ends there",
+            err=True,
+        )
     mismatch = getattr(src, "rig_mismatch", None)
     if rig is not None and callable(mismatch) and (differences := mismatch()):
         warn(f"--rig {rig} does not match the recording {spec}: {'; '.join(differences)}")

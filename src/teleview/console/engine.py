@@ -450,5 +450,6 @@ class ConsoleEngine:
             "scans": self.scans,
             "bad_samples": self.bad_samples,
             "augmentations": dict(self.producer.augmentations),
+            "motion": getattr(self.producer, "motion", None),
             "error": None if self.error is None else str(self.error),
         }

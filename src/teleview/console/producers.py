@@ -57,13 +57,14 @@ class LidarOverlayProducer:
         return {"lidar_view": image}, {"lidar_overlay_ms": (time.perf_counter() - t0) * 1e3}
 
 
-def make_producer(rig: Rig, scan_thread: bool = False):
+def make_producer(rig: Rig, scan_thread: bool = False, poses=None):
     """The richest producer this rig supports: the full view pipeline (augmented view, novel views, depth) when it
     has a camera and a lidar, one camera being enough (without an occluder the augmented view is the camera as it
     is); without a lidar, no derived views. ``scan_thread``: each scan's work on its own thread, so frames never
-    wait for it (live); without it every view is made from the newest scan (offline, reproducible)."""
+    wait for it (live); without it every view is made from the newest scan (offline, reproducible). ``poses``: the
+    source, when it has a pose stream (a moving machine: :class:`ViewPipelineProducer`)."""
     if rig.lidars and rig.cameras:
         from teleview.console.view_producer import ViewPipelineProducer
 
-        return ViewPipelineProducer(rig, scan_thread=scan_thread)
+        return ViewPipelineProducer(rig, scan_thread=scan_thread, poses=poses)
     return LidarOverlayProducer(rig)

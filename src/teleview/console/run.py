@@ -87,7 +87,7 @@ def serve(
     tune_allocator()
     engine = ConsoleEngine(
         source,
-        make_producer(source.rig, scan_thread=scan_thread),
+        make_producer(source.rig, scan_thread=scan_thread, poses=source),
         on_chunk=lambda *_: None,
         view_rate_hz=view_rate_hz,
     )
@@ -164,7 +164,7 @@ def run_headless(source: Source, out: Path, frames: int, view_rate_hz: float = 0
 
     engine = ConsoleEngine(
         source,
-        make_producer(source.rig),
+        make_producer(source.rig, poses=source),
         on_chunk=on_chunk,
         view_rate_hz=view_rate_hz,
         lossless=True,

@@ -16,6 +16,7 @@ import threading
 import numpy as np
 
 from teleview.geometry import as_transform, rotation_x, rotation_z
+from teleview.motion import EgoMotion
 from teleview.rig import Rig
 from teleview.sensors import Frame, Scan
 from teleview.views.overlay import colourise_depth
@@ -34,8 +35,19 @@ TOGGLES = {"occluder_removal": "occluder", "lidar_filter": "filter", "pierce_rem
 class ViewPipelineProducer:
     """Adapts ViewPipeline to the console: stream names, toggles and draggable novel-view poses."""
 
-    def __init__(self, rig: Rig, config: PipelineConfig | None = None, scan_thread: bool = False):
-        self.pipeline = ViewPipeline(rig, config or PipelineConfig())
+    def __init__(
+        self, rig: Rig, config: PipelineConfig | None = None, scan_thread: bool = False, poses=None
+    ):
+        """``poses``: the source's pose stream on a moving machine (a source with ``pose_stream`` and
+        ``poses_between``, as the driving sim): the pipeline that works on the scans then moves each scan's points
+        to each frame's time (:class:`~teleview.motion.EgoMotion`), and :attr:`motion` says how that goes."""
+        self._poses = poses if poses is not None and getattr(poses, "pose_stream", None) else None
+        self._ego = None if self._poses is None else EgoMotion(use_odometry=False, name=self._poses.pose_stream)
+        self._fed_ns: int | None = None
+        #: the ego-motion's source and state for the page (None: a standing rig, no pose stream)
+        self.motion: dict | None = None
+        ego_front = self._ego if not scan_thread else None
+        self.pipeline = ViewPipeline(rig, config or PipelineConfig(), ego=ego_front)
         p = self.pipeline
         self._novel_key = {f"novel_{k}": k for k in p.novel_cameras}
         self.novel_views = {
@@ -49,7 +61,7 @@ class ViewPipelineProducer:
         self.last_flags: list[str] = []
         self._bg: ViewPipeline | None = None
         if scan_thread:
-            self._bg = ViewPipeline(rig, config or PipelineConfig(), warm_up=False)
+            self._bg = ViewPipeline(rig, config or PipelineConfig(), warm_up=False, ego=self._ego)
             self._ready_lock = threading.Lock()
             self._ready: dict | None = None  # the scan thread's finished state, for the frame path to adopt
             self._scan_ms: dict[str, float] = {}
@@ -120,7 +132,11 @@ class ViewPipelineProducer:
                     self._submit(frames, scan)
                     scan = None
                 scan_ms = self._adopt()
+            if scan is not None:
+                self._feed_poses(frames, scan)
             res = self.pipeline.process(frames, scan)
+            if scan is not None:
+                self._note_motion(res)
             if scan_ms:  # the per-scan stages ran on the scan thread: report their times
                 res.stage_ms.update(scan_ms)
         self.last_counts, self.last_flags = res.counts, res.flags
@@ -135,6 +151,36 @@ class ViewPipelineProducer:
             out["depth"] = colourise_depth(depth)
         return out, {f"{k}_ms": v for k, v in res.stage_ms.items()}
 
+    # -- the moving machine -----------------------------------------------------------------------------------
+    def _feed_poses(self, frames: dict[str, Frame], scan: Scan) -> None:
+        """Give the ego-motion the pose stream's samples up to the newest of the scan's points and the frames (on
+        the thread that works on the scan, the only one that uses the ego-motion)."""
+        if self._ego is None:
+            return
+        times = [f.capture_ns for f in frames.values() if f is not None]
+        if scan.time_ns.size:
+            times += [int(scan.time_ns.min()), int(scan.time_ns.max())]
+        t1 = max([scan.capture_ns, *times])
+        t0 = self._fed_ns if self._fed_ns is not None else min([scan.capture_ns, *times]) - 10**8
+        traj = self._poses.poses_between(t0, t1)
+        if traj is not None:
+            for t, pose in zip(traj.times_ns, traj.world_from_rig, strict=True):
+                self._ego.add_pose(int(t), pose)
+            self._fed_ns = t1
+
+    def _note_motion(self, res) -> None:
+        """The ego-motion's state after a scan, for the page: moving (each scan's points moved to each frame's
+        time), standing (the temporal filter runs), or no motion known yet."""
+        if self._ego is None:
+            return
+        if any(f.kind == "ego_motion_unknown" for f in res.flags):
+            state = "no motion known yet"
+        elif res.counts.get("filter_bypassed_moving"):
+            state = "moving: points moved to each frame's time"
+        else:
+            state = "standing"
+        self.motion = {"source": self._ego.source, "state": state}
+
     # -- the scan thread ----------------------------------------------------------------------------------------
     def _submit(self, frames: dict[str, Frame], scan: Scan) -> None:
         self._worker.submit((dict(frames), scan))
@@ -142,8 +188,10 @@ class ViewPipelineProducer:
     def _scan_work(self, item: tuple) -> None:
         frames, scan = item
         with self._bg_lock:
+            self._feed_poses(frames, scan)
             res = self._bg.process(frames, scan)  # the scan's work and, for its frames, the views' geometry
             state = self._bg.handoff()
+        self._note_motion(res)
         stages = ("filter", "project", "pierce", "ground", "complete")
         ms = {k: v for k, v in res.stage_ms.items() if k in stages}
         with self._ready_lock:

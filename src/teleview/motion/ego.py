@@ -21,7 +21,7 @@ class EgoMotion:
 
     ``poses``: a trajectory the source delivers (sim truth, KITTI poses, a recorded pose stream); live poses can
     be added with :meth:`add_pose`. Without poses, :meth:`add_scan` estimates them with :class:`LidarOdometry`.
-    :attr:`source` says which ('poses' or the odometry's name).
+    :attr:`source` says which ('poses', ``name`` when given, or the odometry's name).
     """
 
     def __init__(
@@ -31,6 +31,7 @@ class EgoMotion:
         odometry: OdometryConfig | None = None,
         history_s: float = 10.0,
         use_odometry: bool | None = None,
+        name: str | None = None,
     ):
         if not (np.isfinite(history_s) and history_s > 0):
             raise ValueError(f"ego-motion: history_s must be positive seconds, got {history_s}")
@@ -47,6 +48,8 @@ class EgoMotion:
         self.odometry = LidarOdometry(rig_from_lidar, odometry) if odo else None
         if self.odometry is not None:
             self._source = "lidar odometry (kiss-icp)"
+        if name is not None:  # the pose stream's own name (e.g. 'sim truth'), for poses added live
+            self._source = name
         #: scans the odometry could not register (dropped, counted)
         self.failed_scans = 0
 

@@ -174,6 +174,25 @@ class MineDrift:
             out = np.einsum("nij,njk->nik", self._seg_pose[k], se3_exp(dt[:, None] * self._seg_twist[k]))
         return out[0] if scalar else out
 
+    def leaves_drift_ns(self, horizon_s: float = 3600.0, step_s: float = 0.1) -> int | None:
+        """When the driving machine first has a sensor (a camera or the lidar) outside the drift (ns, to
+        ``step_s``), or None when it stands or stays inside for ``horizon_s``: a sim drive ends there."""
+        if not self.moving:
+            return None
+        centres = [self.rig.camera(c.name).centre_in_world for c in self.cfg.cameras]
+        if self.cfg.lidar is not None:
+            centres.append(self.rig.lidar(self.cfg.lidar.name).rig_from_lidar[:3, 3])
+        local = np.array(centres, dtype=np.float64)
+        step = round(step_s * 1e9)
+        for start in range(0, round(horizon_s * 1e9), step * 1000):
+            times = np.arange(start, start + step * 1000, step, dtype=np.int64)
+            poses = self.world_from_rig(times)
+            world = np.einsum("nij,kj->nki", poses[:, :3, :3], local) + poses[:, None, :3, 3]
+            for t, pts in zip(times, world, strict=True):
+                if not all(self.scene.inside(p) for p in pts):
+                    return int(t)
+        return None
+
     def pose_trajectory(self, times_ns) -> Trajectory:
         """The exact poses at ``times_ns`` as a :class:`~teleview.motion.Trajectory` (source 'sim truth')."""
         t = np.asarray(times_ns, dtype=np.int64)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import heapq
 import time
 
+import numpy as np
+
 from teleview.sensors import Sample, Source, StreamInfo
 
 from .config import SimConfig
@@ -38,6 +40,14 @@ class SimSource(Source):
         self.realtime = bool(realtime)
         self.finished = False
         self._end_ns = None if duration_s is None else round(duration_s * 1e9)
+        #: a driving machine reaches the drift's walls or end (rig ns; None: it never does): the source ends a
+        #: lidar sweep before
+        leaves = self.drift.leaves_drift_ns()
+        self.drive_ends_ns = None if leaves is None else max(0, leaves - 200_000_000)
+        if self.drive_ends_ns is not None:
+            self._end_ns = min(
+                self.drive_ends_ns, self._end_ns if self._end_ns is not None else self.drive_ends_ns
+            )
         self._heap: list[tuple[int, int, int]] = []  # (capture_ns, stream order, seq)
         self._streams: list[tuple[str, str]] = [(c.name, "camera") for c in self.cfg.cameras]
         if self.cfg.lidar is not None:
@@ -52,6 +62,24 @@ class SimSource(Source):
         self.wall_from_rig_ns: int | None = None
         #: samples a real-time run skipped because the next sample of the same stream was already due
         self.skipped = {name: 0 for name, _ in self._streams}
+
+    #: the rate of the driving machine's pose stream (its navigation's poses, exact here), Hz
+    POSE_RATE_HZ = 100.0
+
+    @property
+    def pose_stream(self) -> str | None:
+        """What the source's pose stream is ('sim truth' while the machine drives), None when it has none."""
+        return "sim truth" if self.cfg.drive is not None else None
+
+    def poses_between(self, t0_ns: int, t1_ns: int):
+        """The pose stream's samples in (t0_ns, t1_ns] (every 1 / POSE_RATE_HZ s, and one at t1_ns): a
+        :class:`~teleview.motion.Trajectory` of ``world_from_rig``, or None when none falls there."""
+        step = round(1e9 / self.POSE_RATE_HZ)
+        t0, t1 = int(t0_ns), int(t1_ns)
+        if t1 <= t0:
+            return None
+        grid = np.arange((t0 // step + 1) * step, t1, step, dtype=np.int64)
+        return self.drift.pose_trajectory(np.append(grid, t1))
 
     def _time_ns(self, k: int, seq: int) -> int:
         name, kind = self._streams[k]

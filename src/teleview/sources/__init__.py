@@ -58,6 +58,9 @@ _SIM_KEYS = {
     "columns": "lidar columns per sweep",
     "lidar_hz": "lidar sweep rate in Hz",
     "boom": "off to remove the occluding boom",
+    "speed": "m/s, the machine drives along the drift (0 to 5; its exact poses are the source's pose stream; "
+    "the source ends where it would reach the drift's end or a wall)",
+    "turn": "deg/s, the machine turns while it drives (with speed)",
 }
 
 
@@ -158,6 +161,14 @@ def _build_sim(options: str, realtime: bool | None) -> Source:
         cfg = cfg.with_lidar(**lidar_changes)
     if "boom" in opts and not _bool("boom", opts["boom"]):
         cfg = dataclasses.replace(cfg, boom=None)
+    if "turn" in opts and "speed" not in opts:
+        raise SourceSpecError("sim option turn needs speed (the machine turns while it drives), e.g. speed=3,turn=6")
+    if "speed" in opts:
+        from teleview.sim.config import DriveConfig
+
+        speed = _number("speed", opts["speed"], float)
+        turn = _number("turn", opts["turn"], float) if "turn" in opts else 0.0
+        cfg = dataclasses.replace(cfg, drive=DriveConfig(segments=((0.0, speed, turn),)))
     duration = _number("duration", opts["duration"], float) if "duration" in opts else None
     if duration is not None and duration < 0:
         raise SourceSpecError(f"sim option duration={opts['duration']!r}: expected seconds >= 0")

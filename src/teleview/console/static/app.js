@@ -160,7 +160,8 @@ function renderStats(st) {
   $("stages").querySelector("tbody").innerHTML = Object.entries(st.stages_ms)
     .map(([k, v]) => `<tr><td>${k.replace(/_ms$/, "").replace(/_/g, " ")}</td><td>${v.toFixed(2)} ms</td></tr>`).join("");
   const rejected = Object.values(st.rejected || {}).reduce((a, b) => a + b, 0);
-  $("health").textContent = `lidar scans ${st.scans} · bad samples ${st.bad_samples} · clients ${st.clients} · rejected messages ${rejected}` + (st.error ? ` · ERROR ${st.error}` : "");
+  const motion = st.motion ? ` · ego-motion (${st.motion.source}): ${st.motion.state}` : "";
+  $("health").textContent = `lidar scans ${st.scans} · bad samples ${st.bad_samples} · clients ${st.clients} · rejected messages ${rejected}` + motion + (st.error ? ` · ERROR ${st.error}` : "");
   showFlow(st.client || null);
 }
 
