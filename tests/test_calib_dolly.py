@@ -89,3 +89,19 @@ def test_box_plots_are_written(dolly, artifacts_dir):
         path = artifacts_dir / f"calib_dolly_boxplots.{suffix}"
         box_plots([out[False][1], out[True][1]], path)
         assert path.stat().st_size > 10_000
+
+
+def test_the_dolly_assessment_reports_each_step_and_scores_both_target_based_calibrations():
+    """calibration.dolly_assessment.assess_dolly, target-based only (seconds): one progress line per step, and
+    the rig-constrained calibration closer to the identity constraints than every view alone (the thesis's
+    Paper I finding; oracle: the dolly's exact cameras, scored by assess_grid)."""
+    from teleview.calibration.dolly_assessment import assess_dolly, steps
+    from teleview.calibration.models import lens_model
+    from teleview.calibration.simulate import DollyConfig
+
+    lines: list[str] = []
+    results = assess_dolly(DollyConfig(noise_px=0.2, n_placements=4), lens_model("pinhole5"), True, None, lines.append)
+    assert [ln.split(" ", 1)[0] for ln in lines] == [f"[{k}/{steps(True)}]" for k in (1, 2, 3)]
+    alone, rig = (a.summary() for a in results)
+    assert alone["method"] == "every view alone" and rig["method"] == "rig-constrained"
+    assert rig["column_distance_mse_mm2"] < alone["column_distance_mse_mm2"]

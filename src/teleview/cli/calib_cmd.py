@@ -196,16 +196,8 @@ def assess(
     calibration of your own grid dataset against its constraints."""
     from rich.console import Console
 
-    from teleview.calibration.assessment import (
-        GridEstimate,
-        assess_grid,
-        box_plots,
-        estimate_from_calibration,
-        estimate_from_cameras,
-    )
-    from teleview.calibration.calibrate import calibrate_rig
-    from teleview.calibration.models import param_names, params_from_camera
-    from teleview.calibration.simulate import DollyConfig, simulate_dolly
+    from teleview.calibration.assessment import assess_grid, box_plots, estimate_from_cameras
+    from teleview.calibration.simulate import DollyConfig
     from teleview.files import check_output, write_text
 
     if not (0 <= noise_px <= 100):
@@ -248,66 +240,16 @@ def assess(
         return
     import time
 
-    steps = 3 if target_only else 5
+    from teleview.calibration.dolly_assessment import assess_dolly
+
     t_start = time.perf_counter()
-
-    def step(k: int, text: str) -> None:
-        typer.echo(f"[{k}/{steps}] {text} ({time.perf_counter() - t_start:.0f} s)", err=True)
-
-    cfg = DollyConfig(noise_px=noise_px, n_placements=placements)
-    step(
-        1,
-        f"simulating the dolly: {cfg.n_cameras} cameras x {cfg.n_positions} positions, {placements} board placements",
+    results = assess_dolly(
+        DollyConfig(noise_px=noise_px, n_placements=placements),
+        lens,
+        target_only=target_only,
+        keep=targetless,
+        progress=lambda text: typer.echo(text, err=True),
     )
-    data = simulate_dolly(cfg)
-    truth = GridEstimate(
-        "truth",
-        param_names(model),
-        {
-            (c, p): params_from_camera(data.cameras[c], model)
-            for c in range(cfg.n_cameras)
-            for p in range(cfg.n_positions)
-        },
-        data.world_from_camera,
-    )
-    results = []
-    for k, (rig, label) in enumerate(((False, "every view alone"), (True, "rig-constrained")), start=2):
-        step(k, f"target-based calibration, {label} ({lens.describe()})")
-        cal = calibrate_rig(data.views(rig), data.image_sizes(rig), model=lens)
-        est = estimate_from_calibration(cal, cfg.n_cameras, cfg.n_positions, rig, label)
-        results.append(
-            assess_grid(est, cfg.n_cameras, cfg.n_positions, cfg.camera_spacing_m, cfg.dolly_step_m, truth)
-        )
-    if not target_only:
-        import tempfile
-
-        from teleview.calibration.targetless import calibrate_targetless, render_dolly
-
-        with tempfile.TemporaryDirectory(prefix="teleview-assess-") as tmp:
-            folder = Path(tmp) if targetless is None else targetless
-            n_views = cfg.n_cameras * cfg.n_positions
-            step(4, f"targetless calibration: rendering the {n_views} views of a textured scene")
-            paths = render_dolly(data, folder / "images")
-            step(5, f"targetless calibration: structure from motion on the {n_views} views (pycolmap)")
-            travel = (cfg.n_positions - 1) * cfg.dolly_step_m
-            with _quiet_colmap():
-                res = calibrate_targetless(
-                    paths, folder / "colmap", ("cam0@pos0", f"cam0@pos{cfg.n_positions - 1}", travel)
-                )
-        typer.echo(
-            f"targetless: {len(res.cameras)} of {len(paths)} views registered, "
-            f"reprojection {res.mean_reprojection_error_px:.3f} px",
-            err=True,
-        )
-        try:
-            est = estimate_from_cameras(
-                res.cameras, cfg.n_cameras, cfg.n_positions, "targetless (SfM)", model
-            )
-        except ValueError as exc:
-            fail(str(exc))
-        results.append(
-            assess_grid(est, cfg.n_cameras, cfg.n_positions, cfg.camera_spacing_m, cfg.dolly_step_m, truth)
-        )
     typer.echo(f"done in {time.perf_counter() - t_start:.0f} s", err=True)
     summary = [a.summary() for a in results]
     kinds = "target-based (board)" + ("" if target_only else " against targetless (structure from motion)")
@@ -341,23 +283,6 @@ def assess(
             ),
         )
         console.print(f"wrote {json_out}")
-
-
-class _quiet_colmap:
-    """Hold COLMAP's own log (thousands of lines on stderr) to its warnings while the assessment runs it."""
-
-    def __enter__(self):
-        import pycolmap
-
-        self._level = pycolmap.logging.minloglevel
-        pycolmap.logging.minloglevel = 1  # warnings and errors only
-        return self
-
-    def __exit__(self, *exc):
-        import pycolmap
-
-        pycolmap.logging.minloglevel = self._level
-        return False
 
 
 @calib_app.command("targetless")
