@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -167,27 +168,25 @@ def _mask_a(ctx: ScanContext, runner: StageRunner, occ_pts: np.ndarray, flags: l
     return mask_a, ms["occluder"]
 
 
-def _camera_work(
-    ctx,
-    runner,
-    enabled,
-    name,
-    pts_lidar,
-    times,
-    occ,
-    occ_pts,
-    plane,
-    cur,
-    flags,
-    traj,
-    image,
-    frame_ns,
-    threaded,
-):
+class _ScanInputs(NamedTuple):
+    """What every camera's share of the scan work reads: the scan's points (lidar frame) and times, the occluder's
+    points (mask over the points, and the points in the rig frame), the ground plane, the scan, the trajectory."""
+
+    pts_lidar: np.ndarray
+    times: np.ndarray
+    occ: np.ndarray | None
+    occ_pts: np.ndarray
+    plane: GroundPlane | None
+    scan: Scan | None
+    traj: object | None
+
+
+def _camera_work(ctx, runner, enabled, flags, inp: _ScanInputs, name, image, frame_ns, threaded):
     """One camera's share: projection (with ``frame_ns``, of the points moved to that time along ``traj``),
     pierce-through removal, ground seeds, occluder mask at depth resolution, and with ``image`` the completion.
     Returns (sparse depth or None, mask or None, counts, ms per stage, points removed, (small, dense) or None)."""
     rig, dcam = ctx.rig, ctx.depth_cams[name]
+    pts_lidar, times, occ, occ_pts, plane, cur, traj = inp
     counts: dict[str, int] = {}
     ms = {"project": 0.0, "pierce": 0.0, "ground": 0.0, "occluder": 0.0}
     removed = 0
@@ -308,28 +307,10 @@ def scan_products(
     guides = guides or {}
     at = frame_times if trajectory is not None and scan is not None and frame_times else {}
     threaded = runner.threads > 1
-    # each camera's completion stays in one thread: the cameras' jobs are the parallel part
+    inp = _ScanInputs(pts_lidar, times, occ, occ_pts, plane, scan, trajectory)
+    # (True: each camera's completion stays in one thread, the cameras' jobs are the parallel part)
     jobs = {
-        name: (
-            _camera_work,
-            (
-                ctx,
-                runner,
-                enabled,
-                name,
-                pts_lidar,
-                times,
-                occ,
-                occ_pts,
-                plane,
-                scan,
-                flags,
-                trajectory,
-                guides.get(name),
-                at.get(name),
-                True,
-            ),
-        )
+        name: (_camera_work, (ctx, runner, enabled, flags, inp, name, guides.get(name), at.get(name), True))
         for name in rig.cameras
     }
     if counts["occluder_points"]:
