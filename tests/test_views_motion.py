@@ -166,3 +166,17 @@ def test_a_driving_sim_source_ends_before_the_machine_leaves_the_drift():
     last = max(s.capture_ns for s in src)  # every sample renders (none from outside the drift)
     assert last < src.drive_ends_ns and src.finished
     assert SimSource(SimConfig()).drive_ends_ns is None
+
+
+def test_info_says_where_the_ego_motion_comes_from():
+    """`teleview info` on a driving sim names its pose stream and when the drive ends; on the standing sim, none."""
+    from typer.testing import CliRunner
+
+    from teleview.cli.main import app
+
+    moving = CliRunner().invoke(app, ["info", "sim:speed=3,width=160,height=90", "-n", "0"])
+    assert moving.exit_code == 0, moving.output
+    text = " ".join(moving.stdout.split())
+    assert "ego-motion: the source's pose stream (sim truth, 100 Hz)" in text and "the drive ends after" in text
+    standing = CliRunner().invoke(app, ["info", "sim:width=160,height=90", "-n", "0"])
+    assert "ego-motion: none (the rig is taken as standing" in " ".join(standing.stdout.split())

@@ -94,6 +94,19 @@ def _open(spec: str, rig: Path | None, realtime: bool | None = None, camera: str
     return src
 
 
+def _ego_motion_text(src) -> str:
+    """Where a view pipeline on this source gets the rig's motion from."""
+    stream = getattr(src, "pose_stream", None)
+    if stream:
+        rate = getattr(src, "POSE_RATE_HZ", None)
+        ends = getattr(src, "drive_ends_ns", None)
+        return (
+            f"the source's pose stream ({stream}{f', {rate:g} Hz' if rate else ''}): the console moves each scan's "
+            "points to the frames' time" + (f"; the drive ends after {ends / 1e9:.1f} s" if ends is not None else "")
+        )
+    return "none (the rig is taken as standing; the console compensates no motion)"
+
+
 def _limits_text(duration_s: float | None, frames: int | None) -> str:
     if frames is not None:
         return f"{frames} samples"
@@ -411,6 +424,7 @@ def info_cmd(
                 str(m.get("count", 0)),
             )
         console.print(rates)
+        console.print(f"ego-motion: {_ego_motion_text(src)}", highlight=False)
         report = getattr(src, "report", None)
         if report is not None and hasattr(report, "summary"):
             console.print(report.summary(), highlight=False)
