@@ -85,7 +85,7 @@ def test_block_by_keeps_blocks_contiguous():
     ("doc", "match"),
     [
         ({"study": {"order": "shuffled"}}, r"study.order: 'shuffled' is not one of"),
-        ({"study": {"seeed": 1}}, r"\[study\]: unknown field\(s\) \['seeed'\]"),
+        ({"study": {"seeed": 1}}, r"\[study\]: unknown field 'seeed' \(did you mean 'seed'\?\)"),
         ({"factors": [{"name": "v", "levels": ["a"]}]}, r"factors\[0\].levels \(v\): expected 2 or more"),
         ({"factors": [{"levels": ["a", "b"]}]}, r"factors\[0\]: missing field 'name'"),
         ({"factors": []}, r"at least one factor"),
@@ -96,9 +96,9 @@ def test_block_by_keeps_blocks_contiguous():
         ({"measures": [{"name": "q", "kind": "opinion"}]}, r"measures\[0\].kind \(q\): 'opinion'"),
         ({"study": {"block_by": "colour"}}, r"study.block_by: 'colour' is not a factor"),
         ({"study": {"repetitions": 0}}, r"study.repetitions: expected a positive integer"),
-        ({"extras": {}}, r"unknown section\(s\) \['extras'\]"),
-        ({"measures": [{"name": "q", "scael": "acr5"}]}, r"measures\[0\]: unknown field\(s\) \['scael'\]"),
-        ({"ssq": {"phase": ["pre"]}}, r"\[ssq\]: unknown field\(s\) \['phase'\]"),
+        ({"extras": {}}, r"unknown section \[extras\] \(expected one of: factors, measures, scales, ssq, study\)"),
+        ({"measures": [{"name": "q", "scael": "acr5"}]}, r"measures\[0\]: unknown field 'scael' \(did you mean 'scale'\?\)"),
+        ({"ssq": {"phase": ["pre"]}}, r"\[ssq\]: unknown field 'phase' \(did you mean 'phases'\?\)"),
     ],
 )
 def test_study_errors_name_the_field(doc, match):

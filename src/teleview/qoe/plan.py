@@ -47,6 +47,7 @@ import numpy as np
 import pandas as pd
 
 from teleview.errors import UserError
+from teleview.fields import hint, unknown
 from teleview.qoe.questionnaires import PRESET_SCALES, Scale
 
 ORDER_SCHEMES = ("random", "latin_square")
@@ -127,9 +128,8 @@ def _fields(table: dict, allowed: set[str], where: str, path: str) -> None:
     """Reject misspelled options instead of ignoring them."""
     if not isinstance(table, dict):
         raise StudyError(f"{path}: {where}: expected a table, got {table!r}")
-    bad = sorted(set(table) - allowed)
-    if bad:
-        raise StudyError(f"{path}: {where}: unknown field(s) {bad}; expected {sorted(allowed)}")
+    for key in unknown(table, allowed):
+        raise StudyError(f"{path}: {where}: unknown field {key!r} ({hint(key, allowed)})")
 
 
 #: the largest study this reads: levels per factor, conditions (the product of the levels), repetitions, training
@@ -184,14 +184,12 @@ def load_study(path: str | Path) -> Study:
 
 def study_from_dict(doc: dict, path: str = "<study>") -> Study:
     known_top = {"study", "factors", "measures", "scales", "ssq"}
-    unknown = sorted(set(doc) - known_top)
-    if unknown:
-        raise StudyError(f"{path}: unknown section(s) {unknown}; expected {sorted(known_top)}")
+    for key in unknown(doc, known_top):
+        raise StudyError(f"{path}: unknown section [{key}] ({hint(key, known_top)})")
     head = doc.get("study", {})
     known_head = {"name", "seed", "order", "repetitions", "training_trials", "block_by"}
-    bad = sorted(set(head) - known_head)
-    if bad:
-        raise StudyError(f"{path}: [study]: unknown field(s) {bad}; expected {sorted(known_head)}")
+    for key in unknown(head, known_head):
+        raise StudyError(f"{path}: [study]: unknown field {key!r} ({hint(key, known_head)})")
     order = head.get("order", "random")
     if order not in ORDER_SCHEMES:
         raise StudyError(f"{path}: study.order: {order!r} is not one of {list(ORDER_SCHEMES)}")

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teleview.fields import hint, unknown
 from teleview.geometry import (
     CAMERA_FROM_LIDAR_AXES,
     CameraModel,
@@ -192,9 +193,8 @@ def read_kitti_object_calib(path: str | Path) -> KittiObjectCalib:
         else None
     )
     known = {"P0", "P1", "P2", "P3", "R0_rect", "Tr_velo_to_cam", "Tr_imu_to_velo"}
-    unknown = sorted(set(kv) - known)
-    if unknown:
-        raise RigError(f"{path}: {unknown[0]}: unknown key; expected only {', '.join(sorted(known))}")
+    for key in unknown(kv, known):
+        raise RigError(f"{path}: {key}: unknown key ({hint(key, known)})")
     return KittiObjectCalib(path, tuple(ps), r0, tr, imu)
 
 

@@ -9,7 +9,6 @@ what was expected.
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import tomllib
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teleview.fields import hint, unknown
 from teleview.geometry import (
     FISHEYE,
     PINHOLE,
@@ -210,18 +210,11 @@ class _Reader:
         return RigError(f"{self.source}: {field}: expected {expected}{tail}")
 
     def check_keys(self, table: dict, allowed: set[str], where: str) -> None:
-        for key in table:
-            if key not in allowed:
-                close = difflib.get_close_matches(key, sorted(allowed), n=1, cutoff=0.6)
-                hint = (
-                    f"; did you mean {close[0]!r}?"
-                    if close
-                    else f"; allowed keys: {', '.join(sorted(allowed))}"
-                )
-                label = f"[{where}]" if where else "the top level"
-                raise RigError(
-                    f"{self.source}: {where + '.' if where else ''}{key}: unknown key in {label}{hint}"
-                )
+        for key in unknown(table, allowed):
+            label = f"[{where}]" if where else "the top level"
+            raise RigError(
+                f"{self.source}: {where + '.' if where else ''}{key}: unknown key in {label} ({hint(key, allowed)})"
+            )
 
     def table(self, parent: dict, key: str, where: str, required: bool = True) -> dict | None:
         field = f"{where}.{key}" if where else key

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from teleview.errors import UserError
+from teleview.fields import hint
 from teleview.rig import Rig
 from teleview.sensors import Source
 
@@ -101,12 +102,10 @@ def parse_sim_options(text: str) -> dict[str, str]:
             raise SourceSpecError(f"sim option {part!r}: expected key=value; keys: {', '.join(_SIM_KEYS)}")
         key, value = (s.strip() for s in part.split("=", 1))
         if key not in _SIM_KEYS:
-            import difflib
-
-            near = difflib.get_close_matches(key, list(_SIM_KEYS), n=1)
-            hint = f" (did you mean {near[0]!r}?)" if near else ""
             keys = "\n  ".join(f"{k}: {v}" for k, v in _SIM_KEYS.items())
-            raise SourceSpecError(f"unknown sim option {key!r}{hint}; the sim options are:\n  {keys}")
+            raise SourceSpecError(
+                f"unknown sim option {key!r} ({hint(key, _SIM_KEYS)}); the sim options are:\n  {keys}"
+            )
         out[key] = value
     return out
 

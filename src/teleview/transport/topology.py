@@ -57,6 +57,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from teleview.errors import UserError
+from teleview.fields import hint, unknown
 from teleview.files import FileError, read_text
 
 from .pattern import pattern_size
@@ -447,9 +448,8 @@ def _table(c: _Ctx, raw: dict, key: str) -> dict:
 
 
 def _unknown(c: _Ctx, key: tuple, table: dict, allowed: set, what: str) -> None:
-    for k in table:
-        if k not in allowed:
-            c.fail(key + (k,), f"{what}: unknown field {k!r}; expected one of {sorted(allowed)}")
+    for k in unknown(table, allowed):
+        c.fail(key + (k,), f"{what}: unknown field {k!r} ({hint(k, allowed)})")
 
 
 def _installed(c: _Ctx, key: tuple, element: str, what: str, check: bool) -> None:
