@@ -87,3 +87,69 @@ def test_toggles_reach_the_scan_threads_pipeline(drift):
         assert live.pipeline.enabled["pierce"] is False and live._bg.enabled["pierce"] is False
     finally:
         live.close()
+
+
+def _psnr(a, b):
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return 10 * np.log10(255.0**2 / mse)
+
+
+@pytest.mark.parametrize("scan_thread", [False, True])
+def test_views_from_half_size_frames_keep_the_depth_and_novel_resolution(scan_thread):
+    """set_view_scale(0.5): the augmented view comes at half the camera's size, the depth and the novel views at
+    their own; the oracle is the full-size producer on the same frames and scan (its augmented view shrunk by
+    area, the same depth and novel views to within the guide's resampling), and back at 1.0 it is that producer
+    again, exactly."""
+    from teleview.console.engine import shrink
+
+    drift = sim.MineDrift(sim.SimConfig(seed=0).with_camera_size(640, 360))
+    full = ViewPipelineProducer(drift.rig)
+    live = ViewPipelineProducer(drift.rig, scan_thread=scan_thread)
+    try:
+        frames, scan = _frames(drift, 2), drift.lidar_scan(1)
+        want, _ = full.process(frames, scan)
+        live.set_view_scale(0.5)
+        live.process(frames, scan)
+        if scan_thread:
+            assert live.wait_scans()
+        got, _ = live.process(frames, None if scan_thread else scan)
+        assert live.view_scale == 0.5 and live.streams["augmented"] == (320, 180)
+        assert got["augmented"].shape == (180, 320, 3)
+        assert _psnr(got["augmented"], shrink(want["augmented"], 320, 180)) > 30
+        for k in ("depth", "novel_behind", "novel_between"):
+            assert got[k].shape == want[k].shape, k
+            assert _psnr(got[k], want[k]) > 30, k
+        live.set_view_scale(1.0)
+        live.process(frames, scan)
+        if scan_thread:
+            assert live.wait_scans()
+        again, _ = live.process(frames, None if scan_thread else scan)
+        for k in want:
+            np.testing.assert_array_equal(again[k], want[k], err_msg=k)
+        with pytest.raises(ValueError):
+            live.set_view_scale(0)
+    finally:
+        live.close()
+
+
+def test_the_console_asks_for_half_size_views_only_while_every_page_shows_them_small(drift):
+    """ConsoleEngine.set_display_width: the augmented view shown at half camera A's width or less -> 0.5; wider,
+    or a page that has not said, or a consumer of the full size (Foxglove) -> 1.0."""
+    from teleview.console.engine import ConsoleEngine
+
+    class _NoSource:
+        rig = drift.rig
+
+    prod = ViewPipelineProducer(drift.rig)
+    eng = ConsoleEngine(_NoSource(), prod, on_chunk=lambda *_: None, encode=False)
+    eng.set_display_width("augmented", W // 2)
+    assert prod._want_scale == 0.5
+    eng.set_display_width("augmented", W // 2 + 40)
+    assert prod._want_scale == 1.0
+    eng.set_display_width("augmented", 100)
+    eng.always_full = True
+    assert prod._want_scale == 1.0
+    eng.always_full = False
+    assert prod._want_scale == 0.5
+    eng.set_display_width("augmented", None)
+    assert prod._want_scale == 1.0

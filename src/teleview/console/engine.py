@@ -154,7 +154,7 @@ class ConsoleEngine:
         #: while False (every page is on the low tier) the full-size streams are not encoded, unless
         #: ``always_full`` (another consumer of every chunk, such as a Foxglove server, takes them)
         self.full_tier = True
-        self.always_full = False
+        self._always_full = False
         self.on_low_chunk: Callable[[str, EncodedChunk], None] | None = None
         #: called with every scan the source delivers, on the capture thread outside the lock (must not raise)
         self.on_scan: Callable[[Scan], None] | None = None
@@ -390,11 +390,36 @@ class ConsoleEngine:
         for chunk in enc.encode(small, self.capture_wall_ns(capture_ns)):
             self.on_low_chunk(name, chunk)
 
+    @property
+    def always_full(self) -> bool:
+        """Another consumer of every chunk (a Foxglove server) takes the full-size streams: they are encoded, and
+        the views made, at full size whatever the pages show."""
+        return self._always_full
+
+    @always_full.setter
+    def always_full(self, on: bool) -> None:
+        self._always_full = bool(on)
+        self._choose_view_scale()
+
     def set_display_width(self, stream: str, width: int | None) -> None:
         """The widest any page shows view ``stream`` at (device pixels; None: no page says): the view is encoded no
-        wider than that (nor than its own width), so no page decodes pixels it does not show."""
+        wider than that (nor than its own width), so no page decodes pixels it does not show; while the augmented
+        view is shown at half camera A's width or less, the views are made from half-size frames."""
         if stream in self.producer.streams:
             self._display_w[stream] = None if width is None else max(MIN_DISPLAY_WIDTH, int(width))
+            self._choose_view_scale()
+
+    def _choose_view_scale(self) -> None:
+        """Half-size frames for the views while every page shows the augmented view at half camera A's width or
+        less (and no consumer takes the full size), else full size."""
+        setter = getattr(self.producer, "set_view_scale", None)
+        source_rig = getattr(self.producer, "source_rig", None)
+        if setter is None or source_rig is None:
+            return
+        shown = self._display_w.get("augmented")
+        full_w = source_rig.camera(self.producer.pipeline.camera_a).width
+        half = shown is not None and not self._always_full and shown <= full_w // 2
+        setter(0.5 if half else 1.0)
 
     def _displayed(self, name: str, image: np.ndarray) -> np.ndarray:
         """``image`` scaled down to the width the pages show stream ``name`` at (:func:`shrink`), if narrower."""

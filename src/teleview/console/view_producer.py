@@ -12,9 +12,11 @@ a newer one replaces it."""
 from __future__ import annotations
 
 import threading
+from dataclasses import replace
 
 import numpy as np
 
+from teleview.console.engine import shrink
 from teleview.geometry import as_transform, rotation_x, rotation_z
 from teleview.motion import EgoMotion
 from teleview.rig import Rig
@@ -46,28 +48,85 @@ class ViewPipelineProducer:
         self._fed_ns: int | None = None
         #: the ego-motion's source and state for the page (None: a standing rig, no pose stream)
         self.motion: dict | None = None
-        ego_front = self._ego if not scan_thread else None
-        self.pipeline = ViewPipeline(rig, config or PipelineConfig(), ego=ego_front)
-        p = self.pipeline
-        self._novel_key = {f"novel_{k}": k for k in p.novel_cameras}
-        self.novel_views = {
-            name: {"yaw_deg": 0.0, "pitch_deg": 0.0, "x_m": 0.0, "y_m": 0.0, "z_m": 0.0}
-            for name in self._novel_key
-        }
+        self._config = config or PipelineConfig()
+        self.source_rig = rig
+        self._scan_thread = scan_thread
+        #: the views are made from the cameras' frames at this fraction of their size (see set_view_scale)
+        self.view_scale = 1.0
+        self._want_scale = 1.0
         self._lock = threading.Lock()
-        self._follow_rig()
-        self.augmentations = {name: p.enabled[stage] for name, stage in TOGGLES.items()}
+        self.novel_views: dict[str, dict] = {}
+        self.augmentations: dict[str, bool] = {}
         self.last_counts: dict[str, int] = {}
         self.last_flags: list[str] = []
         self._bg: ViewPipeline | None = None
         if scan_thread:
-            self._bg = ViewPipeline(rig, config or PipelineConfig(), warm_up=False, ego=self._ego)
             self._ready_lock = threading.Lock()
             self._ready: dict | None = None  # the scan thread's finished state, for the frame path to adopt
             self._scan_ms: dict[str, float] = {}
             self._bg_lock = threading.Lock()  # the scan thread's pipeline: its work, or a page's change to it
-            # a newer scan replaces one still waiting for the scan thread
+        self._build(rig, self._config, warm_up=True)
+        p = self.pipeline
+        self.novel_views = {
+            name: {"yaw_deg": 0.0, "pitch_deg": 0.0, "x_m": 0.0, "y_m": 0.0, "z_m": 0.0}
+            for name in self._novel_key
+        }
+        self.augmentations = {name: p.enabled[stage] for name, stage in TOGGLES.items()}
+        if scan_thread:  # a newer scan replaces one still waiting for the scan thread
             self._worker = LatestWorker(self._scan_work, "teleview-scan", nice=SCAN_NICE)
+
+    def _build(self, rig: Rig, config: PipelineConfig, warm_up: bool = False) -> None:
+        """The frame path's pipeline (and the scan thread's) for ``rig``; the page's toggles and novel-view
+        offsets carried over."""
+        self.pipeline = ViewPipeline(rig, config, warm_up=warm_up, ego=None if self._scan_thread else self._ego)
+        self._novel_key = {f"novel_{k}": k for k in self.pipeline.novel_cameras}
+        if self._scan_thread:
+            with self._bg_lock:
+                self._bg = ViewPipeline(rig, config, warm_up=False, ego=self._ego)
+            with self._ready_lock:
+                self._ready = None  # made on another rig
+        for name, on in self.augmentations.items():
+            for p in (self.pipeline, self._bg):
+                if p is not None:
+                    p.enabled[TOGGLES[name]] = on
+        self._follow_rig()
+
+    def set_view_scale(self, scale: float) -> None:
+        """Make the views from the cameras' frames at ``scale`` (0 < scale <= 1) of their size from the next frame
+        on: the console asks for 0.5 while every page shows the augmented view at half camera A's width or less.
+        The depth and the novel views keep their resolution (their scales are divided by ``scale``), the
+        augmented view is made at the scaled size, so its per-frame work falls by the square. Frames that carry
+        their own rig are always taken at their own size. The pipelines start again (a new rig)."""
+        if not 0 < scale <= 1:
+            raise ValueError(f"view scale must be in (0, 1], got {scale}")
+        self._want_scale = float(scale)
+
+    def _rescale(self, scale: float) -> None:
+        cfg = self._config
+        rig = self.source_rig
+        if scale != 1.0:
+            cameras = {n: replace(c, model=c.model.scaled(scale)) for n, c in rig.cameras.items()}
+            rig = Rig(rig.name, cameras, rig.lidars, rig.occluders)
+            cfg = replace(
+                cfg, depth_scale=min(1.0, cfg.depth_scale / scale), novel_scale=min(1.0, cfg.novel_scale / scale)
+            )
+        self._build(rig, cfg)
+        self.view_scale = scale
+
+    def _scaled_frames(self, frames: dict[str, Frame]) -> dict[str, Frame]:
+        """Each frame shrunk to its camera's size in the pipeline's (scaled) rig."""
+        rig = self.pipeline.rig
+        out = {}
+        for name, f in frames.items():
+            if f is None or name not in rig.cameras:
+                out[name] = f
+                continue
+            cam = rig.camera(name)
+            if f.image.shape[:2] == (cam.height, cam.width):
+                out[name] = f
+                continue
+            out[name] = Frame(shrink(f.image, cam.width, cam.height), f.camera, f.capture_ns, f.seq)
+        return out
 
     def _follow_rig(self) -> None:
         """Stream sizes and the novel views' home poses from the pipeline's (current) rig; the page's offsets
@@ -122,6 +181,12 @@ class ViewPipelineProducer:
         self, frames: dict[str, Frame], scan: Scan | None
     ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
         with self._lock:
+            own_rig = any(isinstance(f, Frame) and f.rig is not None for f in frames.values())
+            want = 1.0 if own_rig else self._want_scale
+            if want != self.view_scale:
+                self._rescale(want)
+            if self.view_scale != 1.0:
+                frames = self._scaled_frames(frames)
             rig = self.pipeline.rig_of(frames)
             if rig is not self.rig:  # frames with their own rig (KITTI object frames): sizes and poses follow
                 self.pipeline.set_rig(rig)
@@ -191,18 +256,19 @@ class ViewPipelineProducer:
             self._feed_poses(frames, scan)
             res = self._bg.process(frames, scan)  # the scan's work and, for its frames, the views' geometry
             state = self._bg.handoff()
+            rig = self._bg.rig
         self._note_motion(res)
         stages = ("filter", "project", "pierce", "ground", "complete")
         ms = {k: v for k, v in res.stage_ms.items() if k in stages}
         with self._ready_lock:
-            self._ready = {"state": state, "ms": ms}
+            self._ready = {"state": state, "ms": ms, "rig": rig}
 
     def _adopt(self) -> dict[str, float]:
         """Take over the scan thread's finished state (its scan, depths and geometry caches), if any; the per-scan
         stage times of the last scan worked on."""
         with self._ready_lock:
             ready, self._ready = self._ready, None
-        if ready is not None:
+        if ready is not None and ready["rig"] is self.pipeline.rig:  # (not work on a rig since replaced)
             self.pipeline.adopt(ready["state"])
             self._scan_ms = ready["ms"]
         return dict(self._scan_ms)
