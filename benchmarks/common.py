@@ -20,7 +20,8 @@ def environment(packages: tuple[str, ...] = ("numpy", "numba", "opencv-contrib-p
         ).stdout.strip()
         dirty = bool(
             subprocess.run(
-                ["git", "status", "--porcelain", "--untracked-files=no"],
+                # the code's state: the benchmarks' own outputs (results/) written before this call do not count
+                ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)benchmarks/results"],
                 capture_output=True,
                 text=True,
                 cwd=RESULTS.parent,
