@@ -21,7 +21,7 @@ def environment(packages: tuple[str, ...] = ("numpy", "numba", "opencv-contrib-p
         dirty = bool(
             subprocess.run(
                 # the code's state: the benchmarks' own outputs (results/) written before this call do not count
-                ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)benchmarks/results"],
+                ["git", "status", "--porcelain", "--untracked-files=no", "--", ":/", ":(top,exclude)benchmarks/results"],
                 capture_output=True,
                 text=True,
                 cwd=RESULTS.parent,
