@@ -153,3 +153,14 @@ def test_the_console_asks_for_half_size_views_only_while_every_page_shows_them_s
     assert prod._want_scale == 0.5
     eng.set_display_width("augmented", None)
     assert prod._want_scale == 1.0
+
+
+def test_after_a_change_of_scale_the_views_start_from_the_newest_scan(drift):
+    """The pipelines made for the new scale take the newest scan again, so the first frame after the change
+    already has its depth (without it: no scan, flag no_scan, no depth tile)."""
+    prod = ViewPipelineProducer(drift.rig)
+    prod.process(_frames(drift, 0), drift.lidar_scan(0))
+    prod.set_view_scale(0.5)
+    out, _ = prod.process(_frames(drift, 1), None)
+    assert prod.view_scale == 0.5 and "depth" in out and out["depth"].any()
+    assert not any(f.kind == "no_scan" for f in prod.last_flags), prod.last_flags

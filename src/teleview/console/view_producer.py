@@ -49,6 +49,7 @@ class ViewPipelineProducer:
         #: the ego-motion's source and state for the page (None: a standing rig, no pose stream)
         self.motion: dict | None = None
         self._config = config or PipelineConfig()
+        self._last_scan: Scan | None = None
         self.source_rig = rig
         self._scan_thread = scan_thread
         #: the views are made from the cameras' frames at this fraction of their size (see set_view_scale)
@@ -183,8 +184,11 @@ class ViewPipelineProducer:
         with self._lock:
             own_rig = any(isinstance(f, Frame) and f.rig is not None for f in frames.values())
             want = 1.0 if own_rig else self._want_scale
+            if scan is not None:
+                self._last_scan = scan
             if want != self.view_scale:
                 self._rescale(want)
+                scan = scan or self._last_scan  # the new pipelines start from the newest scan, not from none
             if self.view_scale != 1.0:
                 frames = self._scaled_frames(frames)
             rig = self.pipeline.rig_of(frames)
