@@ -55,6 +55,8 @@ class SimSource(Source):
         for k in range(len(self._streams)):
             self._push(k, 0)
         self._t0_wall: float | None = None
+        #: (rig ns, wall time) of the instant being delivered (real time)
+        self._instant: tuple[int, float] | None = None
         self._t0_ns = min((h[0] for h in self._heap), default=0)
         self.delivered = {name: 0 for name, _ in self._streams}
         #: real time: Unix-epoch ns minus rig ns (a sample captured at rig time t is due at t + this); None before
@@ -90,9 +92,9 @@ class SimSource(Source):
         if self._end_ns is None or t < self._end_ns:
             heapq.heappush(self._heap, (t, k, seq))
 
-    def _sample_is_stale(self, k: int, seq: int) -> bool:
+    def _sample_is_stale(self, k: int, seq: int, now: float) -> bool:
         next_due = self._t0_wall + (self._time_ns(k, seq + 1) - self._t0_ns) * 1e-9
-        return time.monotonic() >= next_due
+        return now >= next_due
 
     def streams(self) -> list[StreamInfo]:
         out = []
@@ -126,7 +128,12 @@ class SimSource(Source):
             heapq.heappop(self._heap)
             self._push(k, seq + 1)
             name, kind = self._streams[k]
-            if self.realtime and self._sample_is_stale(k, seq):
+            if self.realtime:
+                # the samples of one instant are judged at the wall time the first of them is taken: a sim that
+                # renders them one after another must not skip the later streams' samples and keep the first's
+                if self._instant is None or self._instant[0] != t_ns:
+                    self._instant = (t_ns, time.monotonic())
+            if self.realtime and self._sample_is_stale(k, seq, self._instant[1]):
                 # like a real sensor, a real-time sim that falls behind skips samples rather than lag further
                 self.skipped[name] += 1
                 continue
