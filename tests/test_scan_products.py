@@ -142,3 +142,17 @@ def test_take_scan_filters_a_standing_rig_and_passes_a_moving_one(drift):
     assert flags == ["ego_motion_unknown: test gives no motion at scan 0"]
     off = take_scan(scan, filt, None, False, StageRunner(1), [])
     assert off.scan is scan and off.counts == {}
+
+
+def test_an_ego_motion_that_raises_is_counted_flagged_and_taken_as_unknown(drift):
+    class _Broken:
+        source = "broken"
+
+        def add_scan(self, scan):
+            raise RuntimeError("no fix")
+
+    lidar = drift.rig.lidar(next(iter(drift.rig.lidars)))
+    runner, flags = StageRunner(1), []
+    got = take_scan(drift.lidar_scan(0), TemporalFilter.for_lidar(lidar), _Broken(), True, runner, flags)
+    assert runner.errors == {"motion": 1} and got.trajectory is None
+    assert flags == ["motion_failed: RuntimeError: no fix", "ego_motion_unknown: broken gives no motion at scan 0"]

@@ -29,15 +29,14 @@ class ScanIntake:
     trajectory: object | None
 
 
+def _take(ego, scan: Scan):
+    """(the ego-motion's pose at the scan, its trajectory), after it took the scan."""
+    return ego.add_scan(scan), ego.trajectory
+
+
 def _moving(scan: Scan, ego, runner: StageRunner, flags: list[str]):
     """(whether the machine moves at the scan's time, the trajectory or None), after the ego-motion took it."""
-    try:
-        pose = ego.add_scan(scan)
-        traj = ego.trajectory
-    except Exception as exc:  # a live pipeline never dies of one scan
-        runner.errors["motion"] = runner.errors.get("motion", 0) + 1
-        flags.append(f"motion_failed: {type(exc).__name__}: {exc}")
-        pose, traj = None, None
+    pose, traj = runner.one("motion", flags, _take, ego, scan) or (None, None)
     if pose is None or traj is None or len(traj) < 2:
         flags.append(f"ego_motion_unknown: {ego.source} gives no motion at scan {scan.seq}")
         return False, None

@@ -170,23 +170,25 @@ def _mask_a(ctx: ScanContext, runner: StageRunner, occ_pts: np.ndarray, flags: l
 
 class _ScanInputs(NamedTuple):
     """What every camera's share of the scan work reads: the scan's points (lidar frame) and times, the occluder's
-    points (mask over the points, and the points in the rig frame), the ground plane, the scan, the trajectory."""
+    points (mask over the points, and the points in the rig frame), the occluder boxes the lidar sees enough of,
+    the ground plane, the scan, the trajectory."""
 
     pts_lidar: np.ndarray
     times: np.ndarray
     occ: np.ndarray | None
     occ_pts: np.ndarray
+    present: dict
     plane: GroundPlane | None
     scan: Scan | None
     traj: object | None
 
 
-def _camera_work(ctx, runner, enabled, flags, inp: _ScanInputs, name, image, frame_ns, threaded):
+def _camera_work(ctx, runner, enabled, flags, inp: _ScanInputs, name, image, frame_ns):
     """One camera's share: projection (with ``frame_ns``, of the points moved to that time along ``traj``),
     pierce-through removal, ground seeds, occluder mask at depth resolution, and with ``image`` the completion.
     Returns (sparse depth or None, mask or None, counts, ms per stage, points removed, (small, dense) or None)."""
     rig, dcam = ctx.rig, ctx.depth_cams[name]
-    pts_lidar, times, occ, occ_pts, plane, cur, traj = inp
+    pts_lidar, times, occ, occ_pts, present, plane, cur, traj = inp
     counts: dict[str, int] = {}
     ms = {"project": 0.0, "pierce": 0.0, "ground": 0.0, "occluder": 0.0}
     removed = 0
@@ -216,12 +218,6 @@ def _camera_work(ctx, runner, enabled, flags, inp: _ScanInputs, name, image, fra
                 sparse = pr.depth
                 removed += pr.n_removed
         if enabled["pierce"] and occ is not None and name != ctx.camera_a:
-            margin, least = ctx.occluder.point_margin_m, ctx.occluder.min_points
-            present = {
-                k: b
-                for k, b in rig.occluders.items()
-                if int(points_in_occluders(occ_pts, [b], margin).sum()) >= least
-            }
             if present:  # points behind the occluder as this camera sees it (the lidar may barely see it)
                 pb = runner.one("pierce", flags, remove_behind_boxes, sparse, dcam, present)
                 if pb is not None:
@@ -252,7 +248,8 @@ def _camera_work(ctx, runner, enabled, flags, inp: _ScanInputs, name, image, fra
     if image is not None:
         with timed(ms, "complete"):
             ignore = mask if name == ctx.camera_a else None
-            completed = runner.one("complete", flags, ctx.complete, name, image, sparse, ignore, threaded)
+            # (threaded: each camera's completion stays in one thread, the cameras' jobs are the parallel part)
+            completed = runner.one("complete", flags, ctx.complete, name, image, sparse, ignore, True)
     return sparse, mask, counts, ms, removed, completed
 
 
@@ -306,11 +303,18 @@ def scan_products(
 
     guides = guides or {}
     at = frame_times if trajectory is not None and scan is not None and frame_times else {}
-    threaded = runner.threads > 1
-    inp = _ScanInputs(pts_lidar, times, occ, occ_pts, plane, scan, trajectory)
-    # (True: each camera's completion stays in one thread, the cameras' jobs are the parallel part)
+    present = {}
+    if enabled["pierce"] and occ is not None:  # the boxes the lidar sees enough of, for the other cameras
+        with timed(stage_ms, "pierce"):
+            margin, least = ctx.occluder.point_margin_m, ctx.occluder.min_points
+            present = {
+                k: b
+                for k, b in rig.occluders.items()
+                if int(points_in_occluders(occ_pts, [b], margin).sum()) >= least
+            }
+    inp = _ScanInputs(pts_lidar, times, occ, occ_pts, present, plane, scan, trajectory)
     jobs = {
-        name: (_camera_work, (ctx, runner, enabled, flags, inp, name, guides.get(name), at.get(name), True))
+        name: (_camera_work, (ctx, runner, enabled, flags, inp, name, guides.get(name), at.get(name)))
         for name in rig.cameras
     }
     if counts["occluder_points"]:
@@ -318,7 +322,7 @@ def scan_products(
     done = runner.many("scan", flags, jobs)
     mask_a, ms_a = done.pop(None, (None, 0.0))
     stage_ms["occluder"] += ms_a
-    parallel = threaded and len(jobs) > 1
+    parallel = runner.threads > 1 and len(jobs) > 1
     sparse_by_cam, masks_small, completed = {}, {}, {}
     removed_total = 0
     per_stage: dict[str, list[float]] = {}

@@ -71,7 +71,6 @@ def novel_views(
     ctx: ScanContext,
     cameras: Mapping[str, CameraModel],
     config: RenderConfig,
-    backend: str,
     splats: dict[str, dict],
     images: Mapping[str, np.ndarray],
     smalls: Mapping[str, np.ndarray],
@@ -89,7 +88,7 @@ def novel_views(
     if augmented is not None and mask_a is not None:
         srcs[a] = ctx.small(a, augmented)
     skip = {n: m for n, m in products.masks_small.items() if n != a}
-    if backend == "gpu":
+    if ctx.backend == "gpu":
         jobs = {v: (gpu_render, (ctx.rig, srcs, depths, cam, config, skip)) for v, cam in cameras.items()}
     else:
         jobs = {

@@ -87,13 +87,24 @@ class ViewPipeline:
     def errors(self) -> dict[str, int]:
         return self.runner.errors
 
+    @property
+    def rig(self) -> Rig:
+        return self.scan_context.rig
+
+    @property
+    def camera_a(self) -> str:
+        return self.scan_context.camera_a
+
+    @property
+    def lidar(self):
+        return self.scan_context.lidar
+
     def _bind(self, rig: Rig) -> None:
         """Everything that depends on the rig; the lidar history and every per-scan cache start empty."""
         config = self.config
         ctx, camera_b = scan_context(rig, config, self.backend)
         # nothing above changed the pipeline: a rig it cannot use leaves it as it was
-        self.rig, self.scan_context, self.camera_a, self.camera_b = rig, ctx, ctx.camera_a, camera_b
-        self.lidar = ctx.lidar
+        self.scan_context, self.camera_b = ctx, camera_b
         self.filter = TemporalFilter.for_lidar(self.lidar, config.filter)
         self.novel_cameras: dict[str, CameraModel] = default_novel_cameras(
             rig, self.camera_a, config.novel_scale
@@ -255,7 +266,7 @@ class ViewPipeline:
         novel = {}
         with timed(stage_ms, "novel"):  # 6. novel views
             if self.enabled["novel"] and depths:
-                views = (self.novel_cameras, self.config.render, self.backend, self._splats)
+                views = (self.novel_cameras, self.config.render, self._splats)
                 inputs = (images, smalls, depths, augmented, mask_a, products)
                 novel = novel_views(run, *fc, ctx, *views, *inputs)
         stage_ms["depth"] = sum(stage_ms[k] for k in ("filter", "project", "pierce", "ground", "complete"))
