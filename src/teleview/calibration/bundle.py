@@ -1,4 +1,4 @@
-"""Joint bundle adjustment over cameras, rig positions and board poses (scipy ``least_squares``, sparse Jacobian).
+"""Joint bundle adjustment over cameras, rig positions and board poses (Levenberg-Marquardt, sparse Jacobian).
 
 Every view ``v`` is one image of one board placement. Its board-to-camera transform is the chain
 
@@ -28,6 +28,7 @@ import numpy as np
 
 from teleview.geometry import invert, rotation_from_rvec, rvec_from_rotation
 
+from .least_squares import LMSettings, damped_step, levenberg_marquardt, sparse_jacobian
 from .models import n_params, param_names, project_camera_frame
 
 __all__ = ["BundleProblem", "BundleResult", "bundle_adjust", "rodrigues_batch", "average_transforms"]
@@ -298,7 +299,7 @@ def bundle_adjust(
         def fun(x: np.ndarray, idx=idx) -> np.ndarray:
             return np.nan_to_num(residual_all(x)[idx], nan=1e6).ravel()
 
-        x, jac, cost = _levenberg_marquardt(fun, x, rows, cols, colours, layout.size)
+        x, jac, cost = _solve(fun, x, rows, cols, colours, layout.size)
         history.append(cost)
         if not reject_outliers or _round == max_rounds - 1:
             break
@@ -378,54 +379,27 @@ def _colours(layout: _Layout) -> np.ndarray:
     return col
 
 
-def _jacobian(fun, x, rows, cols, colours, size):
-    """Sparse Jacobian by central differences, one pair of evaluations per colour."""
-    from scipy.sparse import csr_matrix
+def _solve(fun, x, rows, cols, colours, size, max_iter: int = 100):
+    """Levenberg-Marquardt on the dense normal equations (parameters number hundreds, residuals thousands): the
+    solution, the Jacobian there and the cost."""
+    kept: dict = {}
 
-    h = 1e-6 * (1.0 + np.abs(x))
-    vals = np.empty(len(rows))
-    for c in np.unique(colours):
-        sel = colours == c
-        step = np.where(sel, h, 0.0)
-        diff = (fun(x + step) - fun(x - step)) / 2
-        entries = sel[cols]
-        vals[entries] = diff[rows[entries]] / h[cols[entries]]
-    n_res = int(rows.max()) + 1
-    return csr_matrix((vals, (rows, cols)), shape=(n_res, size))
+    def evaluate(x):
+        r = fun(x)
+        return float(r @ r), r
 
+    def linearise(x, r):
+        jac = sparse_jacobian(fun, x, rows, cols, colours, size)
+        kept["x"], kept["jac"] = x, jac
+        return (jac.T @ jac).toarray(), jac.T @ r
 
-def _levenberg_marquardt(fun, x, rows, cols, colours, size, max_iter: int = 100):
-    """Levenberg-Marquardt on the dense normal equations (parameters number hundreds, residuals thousands)."""
-    r = fun(x)
-    cost = float(r @ r)
-    lam = 1e-3
-    jac = _jacobian(fun, x, rows, cols, colours, size)
-    for _ in range(max_iter):
-        a = (jac.T @ jac).toarray()
-        g = jac.T @ r
-        d = np.maximum(np.diag(a), 1e-12)
-        improved = False
-        while lam < 1e10:
-            try:
-                step = np.linalg.solve(a + lam * np.diag(d), -g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            r_new = fun(x + step)
-            c_new = float(r_new @ r_new)
-            if c_new < cost:
-                improved = True
-                break
-            lam *= 10
-        if not improved:
-            break
-        x = x + step
-        done = cost - c_new < 1e-14 * cost or np.max(np.abs(step) / (1.0 + np.abs(x))) < 1e-12
-        r, cost = r_new, c_new
-        lam = max(lam / 10, 1e-9)
-        jac = _jacobian(fun, x, rows, cols, colours, size)
-        if done:
-            break
+    def converged(cost, new_cost, step, new_x):
+        return cost - new_cost < 1e-14 * cost or np.max(np.abs(step) / (1.0 + np.abs(new_x))) < 1e-12
+
+    x, cost, _ = levenberg_marquardt(
+        x, evaluate, linearise, lambda ag, lam: damped_step(*ag, lam), LMSettings(max_iter=max_iter), None, converged
+    )
+    jac = kept["jac"] if kept.get("x") is x else sparse_jacobian(fun, x, rows, cols, colours, size)
     return x, jac, cost
 
 

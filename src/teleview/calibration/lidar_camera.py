@@ -21,6 +21,8 @@ from teleview.geometry import (
     transform_points,
 )
 
+from .least_squares import LMSettings, damped_step, levenberg_marquardt
+
 __all__ = [
     "fit_plane_ransac",
     "board_plane_in_camera",
@@ -427,30 +429,30 @@ class _EdgeObjective:
         return cost, jtj, jtr
 
 
-def _levenberg_marquardt(objective, x, axes, bounds, iterations=30):
+def _refine(objective, x, axes, bounds, iterations=30):
     """Minimise the objective over the given parameter axes (the others held), damped Gauss-Newton with IRLS
     weights; steps are clipped to ``bounds`` (per-axis limits on the correction)."""
     axes = list(axes)
-    tolerance = np.array([1e-5] * 3 + [1e-4] * 3)  # rad, m
-    lam = 1e-3
-    cost, jtj, jtr = objective.terms(x)
-    for _ in range(iterations):
-        a = jtj[np.ix_(axes, axes)]
-        b = jtr[axes]
-        improved = False
-        for _ in range(8):
-            step = -np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-12), b)
-            cand = x.copy()
-            cand[axes] = np.clip(cand[axes] + step, -bounds[axes], bounds[axes])
-            c_new, jtj_new, jtr_new = objective.terms(cand)
-            if c_new < cost:
-                x, cost, jtj, jtr = cand, c_new, jtj_new, jtr_new
-                lam = max(lam / 3, 1e-6)
-                improved = True
-                break
-            lam *= 4
-        if not improved or np.max(np.abs(step) / tolerance[axes]) < 1:
-            break
+    tolerance = np.array([1e-5] * 3 + [1e-4] * 3)[axes]  # rad, m
+
+    def evaluate(x):
+        cost, jtj, jtr = objective.terms(x)
+        return cost, (jtj, jtr)
+
+    def project(x, step):
+        cand = x.copy()
+        cand[axes] = np.clip(cand[axes] + step, -bounds[axes], bounds[axes])
+        return cand
+
+    x, cost, _ = levenberg_marquardt(
+        x,
+        evaluate,
+        lambda x, terms: (terms[0][np.ix_(axes, axes)], terms[1][axes]),
+        lambda ab, lam: damped_step(*ab, lam),
+        LMSettings(max_iter=iterations, up=4.0, down=3.0, lam_min=1e-6, lam_max=np.inf, max_tries=8),
+        project,
+        lambda cost, new_cost, step, new_x: np.max(np.abs(step) / tolerance) < 1,
+    )
     return x, cost
 
 
@@ -528,7 +530,7 @@ def refine_lidar_by_edges(
     finest_cost = finest.terms(x)[0]
     for scale, axes in schedule:
         objective.set_scale(scale, shared.at_scale)
-        cand, cost = _levenberg_marquardt(objective, x, axes, bounds)
+        cand, cost = _refine(objective, x, axes, bounds)
         cand_finest = finest.terms(cand)[0]
         kept = cand_finest <= finest_cost
         if kept:

@@ -9,8 +9,8 @@ its pose is the chain
 with ``camera_from_rig[0] = I`` and intrinsics shared by all views of a physical camera (the thesis's dolly: the
 same relative pose down a column, the same intrinsics along a row). With ``rig=False`` every view has its own
 intrinsics and pose (what SfM treats the 15 dolly views as). The gauge: the first position's (or view's) pose is
-held; the scale is held by a known distance between two camera centres. scipy ``least_squares`` (trust region,
-Huber loss) with a sparse Jacobian by grouped finite differences. Transforms 4x4 float64 metres; pixels in the
+held; the scale is held by a known distance between two camera centres. Levenberg-Marquardt (Huber loss, the
+points eliminated by Schur complement) with a sparse Jacobian by grouped finite differences. Transforms 4x4 float64 metres; pixels in the
 project's convention.
 """
 
@@ -23,6 +23,7 @@ import numpy as np
 from teleview.geometry import CameraModel, invert
 
 from .bundle import _pose_vec, average_transforms, rodrigues_batch
+from .least_squares import LMSettings, levenberg_marquardt, sparse_jacobian
 from .models import camera_from_params, n_params, params_from_camera, project_camera_frame
 
 __all__ = ["Tracks", "TrackBundleResult", "bundle_adjust_tracks"]
@@ -201,7 +202,7 @@ def bundle_adjust_tracks(
             n_intr + 12 + np.tile(np.arange(3), n_pts),
         ]
     )
-    x = _levenberg_marquardt(reprojection, distance, x0, rows, cols, colours, size, o_p, loss_scale_px)
+    x = _solve(reprojection, distance, x0, rows, cols, colours, size, o_p, loss_scale_px)
     r, t = view_poses(x)
     intr = x[:o_m].reshape(n_g, n_intr)
     cams = []
@@ -217,22 +218,21 @@ def bundle_adjust_tracks(
     )
 
 
-def _levenberg_marquardt(reprojection, distance, x, rows, cols, colours, size, n_cam, loss_scale_px):
+def _solve(reprojection, distance, x, rows, cols, colours, size, n_cam, loss_scale_px):
     """Levenberg-Marquardt with Huber IRLS weights; each step eliminates the points (their 3x3 blocks) and solves
     the reduced camera system (Schur complement). The scale row's derivatives by plain differences. Parameters
     before ``n_cam`` are the cameras' (intrinsics, then poses), the rest the points'."""
     from scipy.sparse import csr_matrix, diags
 
-    from .bundle import _jacobian
-
     def weights(r):
         norm = np.linalg.norm(r.reshape(-1, 2), axis=1)
         return np.repeat(np.minimum(1.0, loss_scale_px / np.maximum(norm, 1e-12)), 2)
 
-    def cost(r, d):
+    def evaluate(x):
+        r, d = reprojection(x), distance(x)
         norm = np.linalg.norm(r.reshape(-1, 2), axis=1)
         c = np.minimum(norm, loss_scale_px)
-        return float(np.sum(c * c + 2 * loss_scale_px * np.maximum(norm - loss_scale_px, 0)) + d * d)
+        return float(np.sum(c * c + 2 * loss_scale_px * np.maximum(norm - loss_scale_px, 0)) + d * d), (r, d)
 
     def distance_gradient(x):
         g = np.zeros(size)
@@ -247,36 +247,26 @@ def _levenberg_marquardt(reprojection, distance, x, rows, cols, colours, size, n
     # row / column indices (within the point block) of every point's 3x3 block
     vr = (np.repeat(base, 9) + np.tile(np.repeat(np.arange(3), 3), n_pts)) - n_cam
     vc = (np.repeat(base, 9) + np.tile(np.tile(np.arange(3), 3), n_pts)) - n_cam
-    r, d = reprojection(x), distance(x)
-    current = cost(r, d)
-    lam = 1e-4
-    for _ in range(50):
-        jac = _jacobian(reprojection, x, rows, cols, colours, size)
+
+    def linearise(x, rd):
+        r, d = rd
+        jac = sparse_jacobian(reprojection, x, rows, cols, colours, size)
         w = weights(r)
         gd = distance_gradient(x)
         gd_sparse = csr_matrix(gd[None, :])
         a = (jac.T @ diags(w) @ jac + gd_sparse.T @ gd_sparse).tocsr()
         g = jac.T @ (w * r) + gd * d
-        u = a[:n_cam, :n_cam].toarray()
-        wd = a[:n_cam, n_cam:].toarray()
         v = np.asarray(a[n_cam:, n_cam:][vr, vc]).reshape(-1, 3, 3)
-        improved = False
-        while lam < 1e8:
-            step = _schur_step(u, wd, v, g, n_cam, lam)
-            cand = x + step
-            r_new, d_new = reprojection(cand), distance(cand)
-            c_new = cost(r_new, d_new)
-            if np.isfinite(c_new) and c_new < current:
-                improved = True
-                break
-            lam *= 10
-        if not improved:
-            break
-        done = current - c_new < 1e-6 * current
-        x, r, d, current = cand, r_new, d_new, c_new
-        lam = max(lam / 10, 1e-9)
-        if done:
-            break
+        return a[:n_cam, :n_cam].toarray(), a[:n_cam, n_cam:].toarray(), v, g
+
+    x, _, _ = levenberg_marquardt(
+        x,
+        evaluate,
+        linearise,
+        lambda system, lam: _schur_step(*system, n_cam, lam),
+        LMSettings(max_iter=50, lam=1e-4, lam_max=1e8),
+        converged=lambda cost, new_cost, step, new_x: cost - new_cost < 1e-6 * cost,
+    )
     return x
 
 
