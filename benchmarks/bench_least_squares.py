@@ -31,7 +31,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import environment, write  # noqa: E402
 
-
 #: scipy's evaluations at most (its default tolerances, 1e-8): at tighter ones it ran for more than 15 minutes on
 #: the stereo set, which teleview solves in about a second
 MAX_NFEV = 100
