@@ -45,7 +45,7 @@ def render(
     from teleview.cli.sources_cmd import _open
     from teleview.depth.completion import METHODS
     from teleview.files import check_output, write_text
-    from teleview.sensors import Frame, Scan
+    from teleview.sensors import Frame, LatestFrames
     from teleview.views import PipelineConfig, StageReport, ViewPipeline, tune_allocator
     from teleview.views.overlay import colourise_depth
 
@@ -58,17 +58,14 @@ def render(
         raise typer.BadParameter(f"{source}: the view pipeline needs a rig with a lidar and a camera")
     pipe = ViewPipeline(src.rig, PipelineConfig(completion=completion))
     out.mkdir(parents=True, exist_ok=True)
-    latest: dict[str, Frame] = {}
-    scan: Scan | None = None
+    latest = LatestFrames()
     pending: Frame | None = None  # camera A's newest frame, rendered once every sample of its instant is in
-    delivered: dict[str, int] = {}
     report = StageReport()
     done = 0
 
     def emit() -> None:
-        nonlocal scan, done
-        r = pipe.process(latest, scan)
-        scan = None
+        nonlocal done
+        r = pipe.process(latest.frames, latest.take_scan())
         report.add_result(r)
         stem = f"{done:05d}"
         if r.augmented is not None:
@@ -92,12 +89,8 @@ def render(
                 pending = None
                 if done >= frames:
                     break
-            if isinstance(sample, Scan):
-                scan = sample
-                continue
-            latest[sample.camera] = sample
-            delivered[sample.camera] = delivered.get(sample.camera, 0) + 1
-            if sample.camera == pipe.camera_a:
+            latest.add(sample)
+            if isinstance(sample, Frame) and sample.camera == pipe.camera_a:
                 pending = sample
         if pending is not None and done < frames:  # the source's last instant
             emit()
@@ -110,7 +103,7 @@ def render(
     }
     write_text(out / "timing.json", json.dumps(summary, indent=2))
     if done == 0:
-        got = ", ".join(f"{n} {c}" for n, c in delivered.items()) or "none"
+        got = ", ".join(f"{n} {c}" for n, c in latest.delivered.items() if n in src.rig.cameras) or "none"
         fail(
             f"{source}: rendered 0 frames: the source ended without a frame of camera {pipe.camera_a}, the camera "
             f"the views are made for (frames it delivered: {got}); check it with 'teleview info {source}'"

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from teleview.sensors import Frame, Scan, Source
+from teleview.sensors import Frame, LatestFrames, Scan, Source
 from teleview.transport.h264_encoder import EncodedChunk, H264Encoder
 from teleview.views.report import StageReport
 
@@ -129,10 +129,7 @@ class ConsoleEngine:
         self.stage_ms = StageReport(window=100)
         self.offset_ns: int | None = None  # wall_ns - rig capture_ns
         self._encoders: dict[str, H264Encoder] = {}
-        self._latest: dict[str, Frame] = {}
-        self._fresh: set[str] = set()
-        self._scan: Scan | None = None
-        self._scan_given: Scan | None = None
+        self._latest = LatestFrames()
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -208,7 +205,7 @@ class ConsoleEngine:
         """Wait until every frame taken from the source has been shown and its views computed; False on timeout."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self._fresh or self._view_due or self._view_busy:
+            while self._latest.has_fresh or self._view_due or self._view_busy:
                 left = deadline - time.monotonic()
                 if left <= 0 or not any(t.is_alive() for t in self._threads[1:]):
                     return False
@@ -244,22 +241,20 @@ class ConsoleEngine:
                 with self._cond:
                     while (
                         self.lossless
-                        and (self._fresh or self._view_due or self._view_busy)
+                        and (self._latest.has_fresh or self._view_due or self._view_busy)
                         and not self._stop.is_set()
                     ):
                         self._cond.wait(timeout=0.5)
                     if isinstance(sample, Scan):
-                        self._scan = sample
+                        self._latest.add(sample)
                         self.scans += 1
                     elif isinstance(sample, Frame):
                         st = self.stats.get(sample.camera)
                         if st is None:
                             self.bad_samples += 1
                             continue
-                        if sample.camera in self._fresh and sample.camera not in self.passthrough:
+                        if self._latest.add(sample) is not None and sample.camera not in self.passthrough:
                             st.dropped += 1  # the processor did not get to the previous frame
-                        self._latest[sample.camera] = sample
-                        self._fresh.add(sample.camera)
                     self._cond.notify_all()
                 if isinstance(sample, Scan) and self.on_scan is not None:
                     self.on_scan(sample)
@@ -277,14 +272,12 @@ class ConsoleEngine:
         """Encode each camera's newest frame as it arrives."""
         while True:
             with self._cond:
-                while not self._fresh and not self._stop.is_set():
+                while not self._latest.has_fresh and not self._stop.is_set():
                     self._cond.wait(timeout=0.5)
-                if self._stop.is_set() and not self._fresh:
+                if self._stop.is_set() and not self._latest.has_fresh:
                     return
-                fresh = sorted(self._fresh)
-                self._fresh.clear()
-                frames = {n: self._latest[n] for n in fresh}
-                if self.primary in frames or self.primary not in self._latest:
+                frames = self._latest.take_fresh()
+                if self.primary in frames or self.primary not in self._latest.frames:
                     self._view_due = bool(self.producer.streams)
                 self._cond.notify_all()
             for name, frame in frames.items():
@@ -301,10 +294,9 @@ class ConsoleEngine:
                     return
                 self._view_due = False
                 self._view_busy = True
-                frames = dict(self._latest)
+                frames = dict(self._latest.frames)
                 # each scan goes to the producer once; None: it keeps using the last (its per-scan work is done)
-                scan = self._scan if self._scan is not self._scan_given else None
-                self._scan_given = self._scan
+                scan = self._latest.take_scan()
             wait = self.view_period_s - (time.monotonic() - self._last_view)
             if wait > 0 and not self.lossless:
                 time.sleep(wait)

@@ -30,7 +30,7 @@ import numpy as np
 from teleview.errors import UserError
 from teleview.geometry import CameraModel, invert, transform_points
 from teleview.rig import CameraSpec, Rig
-from teleview.sensors import Frame, Sample, Scan, Source
+from teleview.sensors import Frame, LatestFrames, Sample, Scan, Source
 from teleview.workers import LatestWorker
 
 from .ar import grid_map, xyz_distance
@@ -349,7 +349,7 @@ class StereoPairSource(Source):
         stereo = CameraModel("stereo", 2 * cam.width, cam.height, k, np.zeros(5))
         self.rig = Rig(f"{source.rig.name}_stereo", {"stereo": CameraSpec(stereo, left.rate_hz)})
         self._tolerance_ns = int(0.5e9 / max(left.rate_hz, 1e-3))
-        self._latest: dict[str, Frame] = {}
+        self._latest = LatestFrames()
         self._seq = 0
         self.unpaired = 0
         self.bad = 0
@@ -389,8 +389,8 @@ class StereoPairSource(Source):
                 continue
             if sample.camera not in (self.live.left_name, self.live.right_name):
                 continue
-            self._latest[sample.camera] = sample
-            fl, fr = self._latest.get(self.live.left_name), self._latest.get(self.live.right_name)
+            self._latest.add(sample)
+            fl, fr = self._latest.frames.get(self.live.left_name), self._latest.frames.get(self.live.right_name)
             if fl is None or fr is None:
                 continue
             if abs(fl.capture_ns - fr.capture_ns) > self._tolerance_ns:
@@ -402,7 +402,7 @@ class StereoPairSource(Source):
                 continue
             t_ns = max(fl.capture_ns, fr.capture_ns)
             image = np.concatenate([fl.image, fr.image], axis=1)
-            del self._latest[self.live.left_name], self._latest[self.live.right_name]
+            self._latest.take((self.live.left_name, self.live.right_name))
             self.live.on_pair(t_ns)
             self.render_ms.append((time.perf_counter() - t0) * 1e3)
             self._seq += 1
