@@ -262,6 +262,22 @@ def all_pairs_sums(a_dirs, a_kz, a_t, b_dirs, b_kz, b_t, w, speed, dt, zmin, zma
     return sum_dd, count, npar
 
 
+@njit(cache=True, inline="always")
+def _propose(a_dirs, b_dirs, w0, w1, w2):
+    """One uniform random pair (i of A, j of B) and the terms :func:`_pair` takes from it (numpy's global random
+    state, seeded by the caller)."""
+    i = np.random.randint(0, a_dirs.shape[0])
+    j = np.random.randint(0, b_dirs.shape[0])
+    a0, a1, a2 = a_dirs[i, 0], a_dirs[i, 1], a_dirs[i, 2]
+    n0 = w1 * a2 - w2 * a1
+    n1 = w2 * a0 - w0 * a2
+    n2 = w0 * a1 - w1 * a0
+    aw = a0 * w0 + a1 * w1 + a2 * w2
+    b0, b1, b2 = b_dirs[j, 0], b_dirs[j, 1], b_dirs[j, 2]
+    bw = b0 * w0 + b1 * w1 + b2 * w2
+    return i, j, a0, a1, a2, n0, n1, n2, aw, b0, b1, b2, bw
+
+
 @njit(cache=True)
 def sample_pairs(a_dirs, a_kz, a_t, b_dirs, b_kz, b_t, w, speed, dt, zmin, zmax, k, max_proposals, seed):
     """Uniform pairs, kept when they count, until ``k`` kept or ``max_proposals`` drawn.
@@ -270,24 +286,14 @@ def sample_pairs(a_dirs, a_kz, a_t, b_dirs, b_kz, b_t, w, speed, dt, zmin, zmax,
     count, so their mean is an unbiased estimate of eq. 5.2.
     """
     np.random.seed(seed)
-    na = a_dirs.shape[0]
-    nb = b_dirs.shape[0]
     w0, w1, w2 = w[0], w[1], w[2]
     wn2 = w0 * w0 + w1 * w1 + w2 * w2
     out = np.empty(k)
     kept = 0
     drawn = 0
     while kept < k and drawn < max_proposals:
-        i = np.random.randint(0, na)
-        j = np.random.randint(0, nb)
+        i, j, a0, a1, a2, n0, n1, n2, aw, b0, b1, b2, bw = _propose(a_dirs, b_dirs, w0, w1, w2)
         drawn += 1
-        a0, a1, a2 = a_dirs[i, 0], a_dirs[i, 1], a_dirs[i, 2]
-        n0 = w1 * a2 - w2 * a1
-        n1 = w2 * a0 - w0 * a2
-        n2 = w0 * a1 - w1 * a0
-        aw = a0 * w0 + a1 * w1 + a2 * w2
-        b0, b1, b2 = b_dirs[j, 0], b_dirs[j, 1], b_dirs[j, 2]
-        bw = b0 * w0 + b1 * w1 + b2 * w2
         s = _reach(speed, dt, a_t[i], b_t[j])
         dd, ok, pp = _pair(a0, a1, a2, n0, n1, n2, aw, a_kz[i], b0, b1, b2, bw, b_kz[j], s, zmin, zmax, wn2)
         if ok > 0.0:
@@ -305,8 +311,6 @@ def sample_pair_geometry(a_dirs, a_kz, b_dirs, b_kz, w, reach, zmin, zmax, k, ma
     Returns (m2, sin2, proposals drawn).
     """
     np.random.seed(seed)
-    na = a_dirs.shape[0]
-    nb = b_dirs.shape[0]
     w0, w1, w2 = w[0], w[1], w[2]
     wn2 = w0 * w0 + w1 * w1 + w2 * w2
     m2 = np.empty(k)
@@ -314,16 +318,8 @@ def sample_pair_geometry(a_dirs, a_kz, b_dirs, b_kz, w, reach, zmin, zmax, k, ma
     kept = 0
     drawn = 0
     while kept < k and drawn < max_proposals:
-        i = np.random.randint(0, na)
-        j = np.random.randint(0, nb)
+        i, j, a0, a1, a2, n0, n1, n2, aw, b0, b1, b2, bw = _propose(a_dirs, b_dirs, w0, w1, w2)
         drawn += 1
-        a0, a1, a2 = a_dirs[i, 0], a_dirs[i, 1], a_dirs[i, 2]
-        n0 = w1 * a2 - w2 * a1
-        n1 = w2 * a0 - w0 * a2
-        n2 = w0 * a1 - w1 * a0
-        aw = a0 * w0 + a1 * w1 + a2 * w2
-        b0, b1, b2 = b_dirs[j, 0], b_dirs[j, 1], b_dirs[j, 2]
-        bw = b0 * w0 + b1 * w1 + b2 * w2
         dd, ok, pp = _pair(
             a0, a1, a2, n0, n1, n2, aw, a_kz[i], b0, b1, b2, bw, b_kz[j], reach, zmin, zmax, wn2
         )
