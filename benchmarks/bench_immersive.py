@@ -17,7 +17,8 @@ same run:
 ``--source SOURCE`` (e.g. ``sim:width=640,height=360``) measures the immersive mode on that source's stereo pair
 instead: the stereo frames the page presents per second (each draws both eyes on their spheres, with the AR of the
 frame), per AR mode, beside the rate the server sends and the source's camera rate, and the share of presented
-frames whose AR is in both eyes; writes ``results/<name>.json`` (default ``immersive_source``).
+frames whose AR is in both eyes. The rate is the frames presented in the window over the span of their capture
+times (at a camera's own rate when none is lost), and beside it over the window's wall-clock time; writes ``results/<name>.json`` (default ``immersive_source``).
 
 ``--before REV`` measures the control latency of the code at git revision REV (its ``src`` exported to a temporary
 folder: the server and the page it serves) and of the working tree, in fresh processes alternated round by round
@@ -240,6 +241,8 @@ def before_after(args) -> dict:
 
 
 FPS_GOAL = 25.0
+#: (stereo frames presented, capture time of the last one presented, us)
+_PRESENTED = "[window.immersive.state.presented, window.immersive.state.lastDrawn.ts]"
 
 
 def measure_source(page, args) -> dict:
@@ -259,7 +262,7 @@ def measure_source(page, args) -> dict:
         for aug in ("A1", "A3"):
             page.select_option("#augmentation", aug)
             time.sleep(1.0)
-            p0 = page.evaluate("window.immersive.state.presented")
+            p0, c0 = page.evaluate(_PRESENTED)
             f0 = app.server.snapshot()["streams"][0]["frames"]
             both = total = 0
             t0 = time.monotonic()
@@ -269,11 +272,14 @@ def measure_source(page, args) -> dict:
                 both += bool(a and a.get("left") and a.get("right"))
                 time.sleep(0.25)
             dt = time.monotonic() - t0
-            p1 = page.evaluate("window.immersive.state.presented")
+            p1, c1 = page.evaluate(_PRESENTED)
             snap = app.server.snapshot()
             s = page.evaluate(_PAGE_STATE)
             out["modes"][aug] = {
-                "page_presented_fps_per_eye": round((p1 - p0) / dt, 2),
+                # the frames presented in the window over the capture times they span: the wall-clock count
+                # below is one frame off whenever a frame is in flight at either end (+-0.1 fps in 10 s)
+                "page_presented_fps_per_eye": round((p1 - p0) / ((c1 - c0) / 1e6), 2),
+                "page_presented_fps_per_eye_wall_clock": round((p1 - p0) / dt, 2),
                 "server_sent_fps": round((snap["streams"][0]["frames"] - f0) / dt, 2),
                 "ar_in_both_eyes_share": round(both / max(total, 1), 3),
                 "frame_ms": _stats(s["frame"]),
