@@ -242,7 +242,12 @@ def before_after(args) -> dict:
 
 FPS_GOAL = 25.0
 #: (stereo frames presented, capture time of the last one presented, us)
-_PRESENTED = "[window.immersive.state.presented, window.immersive.state.lastDrawn.ts]"
+_PRESENTED = """(() => {
+  const s = window.immersive.state;
+  let ts = 0;
+  for (const [k, t] of s.trace) if (t.presented && k > ts) ts = k;
+  return [s.presented, ts];
+})()"""
 
 
 def measure_source(page, args) -> dict:
