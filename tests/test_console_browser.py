@@ -40,6 +40,36 @@ def test_page_shows_every_stream_advancing_with_a_latency_readout(artifacts_dir)
         assert c.server.snapshot()["streams"][0]["latency_ms"] is not None
 
 
+def test_frames_decoded_between_display_frames_each_get_their_own_and_at_most_two_wait():
+    """Four frames of one stream decoded at once (a page that stalled): the two newest wait, one per display frame;
+    the two older are closed unseen, so a page that falls behind shows the newest frames, not a growing queue."""
+    with RunningConsole(_sim_source()) as c, browser_page() as page:
+        page.goto(c.url)
+        page.wait_for_selector(".tile canvas", timeout=30_000)
+        wait_frames(page, "cam_a", 2)
+        out = page.evaluate(
+            """async () => {
+              const s = window.teleview.state.byName["cam_a"];
+              const canvas = new OffscreenCanvas(16, 16);
+              canvas.getContext("2d").fillRect(0, 0, 16, 16);
+              const made = [];
+              for (let i = 0; i < 4; i++) {
+                const f = new VideoFrame(canvas, { timestamp: Date.now() * 1000 });
+                made.push(f);
+                window.teleview.decodedFrame("cam_a", f);
+              }
+              const waiting = s.ready.filter((f) => made.includes(f)).length;
+              const closed = made.map((f) => f.format === null);
+              const before = s.frames;
+              const raf = () => new Promise((r) => requestAnimationFrame(r));
+              await raf(); await raf(); await raf();
+              return { waiting, closed, shown: s.frames - before };
+            }"""
+        )
+    assert out["waiting"] == 2 and out["closed"] == [True, True, False, False], out
+    assert out["shown"] >= 2, out
+
+
 def test_toggling_an_augmentation_changes_its_view():
     with RunningConsole(_sim_source()) as c, browser_page() as page:
         page.goto(c.url)

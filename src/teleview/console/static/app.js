@@ -40,7 +40,7 @@ function makeTile(info, index) {
   if (typeof ResizeObserver !== "undefined") new ResizeObserver(fit).observe(tile);
   tile.fit = fit;
   const s = { info, index, tile, canvas, ctx: canvas.getContext("2d", { alpha: false }), meta: title.querySelector(".meta"),
-              decoder: null, haveKey: false, frames: 0, presented: [], latencies: [], arrivals: [], toMeasure: null, errors: 0,
+              decoder: null, haveKey: false, frames: 0, decoded: 0, presented: [], latencies: [], arrivals: [], ready: [], errors: 0,
               log: [], skipped: 0, lastShownMs: performance.now(), pending: [] };
   if (!state.unsupported) s.decoder = makeDecoder(s);
   if (tile.classList.contains("novel")) attachDrag(s);
@@ -57,14 +57,23 @@ function reportDisplay(name, px) {
   state.displayTimer = setTimeout(() => send({ type: "display", streams: { ...state.display } }), 300);
 }
 
+// Decoded frames wait for the next display frame, one per display frame and stream: two that decode between display
+// frames are both shown rather than the first drawn over unseen. At most READY_MAX wait; an older one is dropped then,
+// so a page that falls behind shows the newest frames, not a growing queue.
+const READY_MAX = 2;
+
+function onDecoded(s, frame) {
+  s.decoded++;
+  s.ready.push(frame);
+  while (s.ready.length > READY_MAX) s.ready.shift().close();
+}
+
 // A decoder that fails is closed, and a new one is made at the stream's next key frame (about one a second), never
 // in a loop: a browser that cannot decode the codec at all is caught by checkCodec() and told on screen.
 function makeDecoder(s) {
   const dec = new VideoDecoder({
     output: (frame) => {
-      s.ctx.drawImage(frame, 0, 0, s.canvas.width, s.canvas.height);
-      s.toMeasure = frame.timestamp / 1000; // capture time, ms since the epoch
-      frame.close();
+      onDecoded(s, frame);
       taken(s, dec.decodeQueueSize === 0 ? s.pending.length : 1);
     },
     error: (e) => { s.errors++; s.haveKey = false; s.decoder = null; taken(s, s.pending.length); console.warn(s.info.name, e); },
@@ -108,8 +117,11 @@ function decodeChunk(s, c, bytes) {
 function animate() {
   const now = clock.now();
   for (const s of state.streams) {
-    if (s.toMeasure !== null) {
-      const lat = now - s.toMeasure;
+    const frame = s.ready.shift();
+    if (frame) {
+      s.ctx.drawImage(frame, 0, 0, s.canvas.width, s.canvas.height);
+      const lat = now - frame.timestamp / 1000; // capture time, ms since the epoch
+      frame.close();
       s.latencies.push(lat);
       if (s.latencies.length > 100) s.latencies.shift();
       s.log.push([performance.timeOrigin + performance.now(), lat]);
@@ -119,7 +131,6 @@ function animate() {
       if (s.presented.length > 50) s.presented.shift();
       s.frames++;
       s.canvas.dataset.frames = String(s.frames);
-      s.toMeasure = null;
     }
   }
   requestAnimationFrame(animate);
@@ -262,6 +273,7 @@ function connect() {
       state.hello = msg; state.codec = msg.codec; state.display = {}; // a new session: say every width again
       checkCodec(msg.codec);
       $("tiles").innerHTML = "";
+      for (const s of state.streams) for (const f of s.ready.splice(0)) f.close();
       state.streams = msg.streams.map(makeTile);
       state.byName = Object.fromEntries(state.streams.map((s) => [s.info.name, s]));
       buildControls(msg);
@@ -297,10 +309,12 @@ function connect() {
 // for tests and for the curious: window.teleview.summary()
 window.teleview = {
   state,
-  summary: () => Object.fromEntries(state.streams.map((s) => [s.info.name, { frames: s.frames, latency_ms: median(s.latencies), arrival_ms: median(s.arrivals), decode_queue: s.decoder ? s.decoder.decodeQueueSize : 0, fps: fpsOf(s), errors: s.errors, skipped: s.skipped, stale: s.tile.classList.contains("stale") }])),
+  summary: () => Object.fromEntries(state.streams.map((s) => [s.info.name, { frames: s.frames, decoded: s.decoded, latency_ms: median(s.latencies), arrival_ms: median(s.arrivals), decode_queue: s.decoder ? s.decoder.decodeQueueSize : 0, fps: fpsOf(s), errors: s.errors, skipped: s.skipped, stale: s.tile.classList.contains("stale") }])),
   // every presented frame since the last call: stream -> [[wall ms, capture->glass ms], ...]
   drain: () => Object.fromEntries(state.streams.map((s) => { const l = s.log; s.log = []; return [s.info.name, l]; })),
   flow: () => state.flow,
+  // a decoded frame of stream `name`, as its decoder hands it over (tests)
+  decodedFrame: (name, frame) => onDecoded(state.byName[name], frame),
   control: () => state.control,
   takeControl: () => send({ type: "take_control" }),
 };
