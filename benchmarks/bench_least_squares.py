@@ -31,8 +31,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import environment, write  # noqa: E402
 
-#: scipy's evaluations at most (its default tolerances, 1e-8): at tighter ones it ran for more than 15 minutes on
-#: the stereo set, which teleview solves in about a second
+#: scipy's evaluations at most (its default tolerances, 1e-8): at tolerances of 1e-12 it had not finished the two
+#: board problems after 17 minutes (teleview: about 2 s for both)
 MAX_NFEV = 100
 
 
