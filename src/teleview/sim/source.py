@@ -133,10 +133,10 @@ class SimSource(Source):
                 # renders them one after another must not skip the later streams' samples and keep the first's
                 if self._instant is None or self._instant[0] != t_ns:
                     self._instant = (t_ns, time.monotonic())
-            if self.realtime and self._sample_is_stale(k, seq, self._instant[1]):
-                # like a real sensor, a real-time sim that falls behind skips samples rather than lag further
-                self.skipped[name] += 1
-                continue
+                if self._sample_is_stale(k, seq, self._instant[1]):
+                    # like a real sensor, a real-time sim that falls behind skips samples rather than lag further
+                    self.skipped[name] += 1
+                    continue
             self.delivered[name] += 1
             if kind == "camera":
                 return self.drift.camera_frame(name, seq)
